@@ -1,0 +1,190 @@
+"""The control laws of the paper as pure compiled functions (no state of their own, no I/O).
+
+Vectors follow the paper's ordering: xi = [psi, x, y, z] (28), eta = [phi, theta]. All angles in
+rad, positions NED in m. Every function writes into caller-owned arrays so a tick allocates nothing.
+The stateful pieces (UDE integrals, observer, command filter) live in arrays owned by
+:class:`flightstack.vehicle.FlightStack` and are passed in explicitly.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+PSI, X, Y, Z = 0, 1, 2, 3
+PHI, THETA = 0, 1
+
+
+@njit(cache=True)
+def wrap_pi(a: float) -> float:
+    """Angle wrapped to [-pi, pi): yaw errors must not jump by 2 pi."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(cache=True)
+def formation_offset(
+    L: float, dL: float, ddL: float, yaw: float, dyaw: float, ddyaw: float, out: np.ndarray
+) -> None:
+    """Offset Delta, Delta', Delta'' (rows of out[3, 4]) of (31)-(33), or (35)-(37) with yaw = psi_1.
+
+    Vehicle 2 sits at vehicle 1 + [0, L sin(yaw), -L cos(yaw), 0].
+    """
+    s, c = math.sin(yaw), math.cos(yaw)
+    for k in range(3):
+        out[k, PSI] = 0.0
+        out[k, Z] = 0.0
+    out[0, X] = L * s
+    out[0, Y] = -L * c
+    out[1, X] = L * dyaw * c + dL * s
+    out[1, Y] = L * dyaw * s - dL * c
+    out[2, X] = -L * dyaw * dyaw * s + L * ddyaw * c + 2.0 * dL * dyaw * c + ddL * s
+    out[2, Y] = L * dyaw * dyaw * c + L * ddyaw * s + 2.0 * dL * dyaw * s - ddL * c
+
+
+@njit(cache=True)
+def tracking_term(
+    u_d: np.ndarray,
+    xi_d: np.ndarray,
+    xi_d_dot: np.ndarray,
+    xi: np.ndarray,
+    xi_dot: np.ndarray,
+    kp: np.ndarray,
+    kd: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """(42)/(43): u_t = u_d + k_p (xi_d - xi) + k_d (xi_d' - xi'); channel 0 is an angle."""
+    for k in range(out.shape[0]):
+        e = xi_d[k] - xi[k]
+        if k == 0:
+            e = wrap_pi(e)
+        out[k] = u_d[k] + kp[k] * e + kd[k] * (xi_d_dot[k] - xi_dot[k])
+
+
+@njit(cache=True)
+def cooperative_term(
+    xi_peer: np.ndarray,
+    xi_peer_dot: np.ndarray,
+    xi: np.ndarray,
+    xi_dot: np.ndarray,
+    offset: np.ndarray,
+    offset_sign: float,
+    alpha: np.ndarray,
+    beta: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """(46) with offset_sign = -1 (vehicle 1, Delta_d) and (47) with +1 (vehicle 2, Delta_2).
+
+    u_c = alpha (xi_peer - xi + s Delta) + beta (xi_peer' - xi' + s Delta').
+    """
+    for k in range(4):
+        e = xi_peer[k] - xi[k] + offset_sign * offset[0, k]
+        if k == PSI:
+            e = wrap_pi(e)
+        out[k] = alpha[k] * e + beta[k] * (xi_peer_dot[k] - xi_dot[k] + offset_sign * offset[1, k])
+
+
+@njit(cache=True)
+def ude_estimate(rate: np.ndarray, rate0: np.ndarray, integral: np.ndarray, t_const: np.ndarray, out: np.ndarray) -> None:
+    """(54): f_hat = (1/T) [xi'(t) - xi'(0) - int_0^t (u_t + u_c) dt] (the xi'(0) term keeps (52) exact
+    for a non-zero initial rate)."""
+    for k in range(out.shape[0]):
+        out[k] = (rate[k] - rate0[k] - integral[k]) / t_const[k]
+
+
+@njit(cache=True)
+def command_conversion(
+    u_xi: np.ndarray,
+    euler: np.ndarray,
+    mass: float,
+    g: float,
+    thrust_min: float,
+    thrust_max: float,
+    max_tilt: float,
+    out: np.ndarray,
+) -> None:
+    """(55)-(58): out = [F_qz [N], phi_d, theta_d] from the commanded accelerations u_x, u_y, u_z.
+
+    Uses the linearised (58) as the paper does, then limits thrust and tilt; a saturated thrust is
+    the value used for the tilt, so the achieved horizontal acceleration is what (25) predicts.
+    """
+    phi, theta, psi = euler[0], euler[1], euler[2]
+    cf = max(math.cos(phi), 0.2)
+    ct = max(math.cos(theta), 0.2)
+    F = mass * (g - u_xi[Z]) / (cf * ct)
+    F = min(max(F, thrust_min), thrust_max)
+    sp, cp = math.sin(psi), math.cos(psi)
+    theta_d = -mass * (u_xi[X] * cp + u_xi[Y] * sp) / (F * cf)
+    phi_d = -mass * (u_xi[X] * sp - u_xi[Y] * cp) / F
+    out[0] = F
+    out[1] = min(max(phi_d, -max_tilt), max_tilt)
+    out[2] = min(max(theta_d, -max_tilt), max_tilt)
+
+
+@njit(cache=True)
+def euler_rates(euler: np.ndarray, omega_b: np.ndarray, out: np.ndarray) -> None:
+    """ZYX Euler-angle rates from body rates, (6)."""
+    sf, cf = math.sin(euler[0]), math.cos(euler[0])
+    ct = math.cos(euler[1])
+    tt = math.tan(euler[1])
+    p, q, r = omega_b[0], omega_b[1], omega_b[2]
+    out[0] = p + tt * (q * sf + r * cf)
+    out[1] = q * cf - r * sf
+    out[2] = (q * sf + r * cf) / ct
+
+
+@njit(cache=True)
+def command_filter_step(state: np.ndarray, target: np.ndarray, ad: np.ndarray, bd: np.ndarray, w2: float, two_zw: float, out: np.ndarray) -> None:
+    """Remark 3, numerical differentiation: a second-order filter x'' = w^2 (eta_d - x) - 2 z w x'.
+
+    out[0, k], out[1, k], out[2, k] = filtered eta_d, its rate and acceleration for channel k; then
+    the state advances one tick with the exact zero-order-hold discretisation (ad, bd).
+    """
+    for k in range(state.shape[0]):
+        x0, x1 = state[k, 0], state[k, 1]
+        out[0, k] = x0
+        out[1, k] = x1
+        out[2, k] = w2 * (target[k] - x0) - two_zw * x1
+        state[k, 0] = ad[0, 0] * x0 + ad[0, 1] * x1 + bd[0] * target[k]
+        state[k, 1] = ad[1, 0] * x0 + ad[1, 1] * x1 + bd[1] * target[k]
+
+
+@njit(cache=True)
+def mix(
+    wrench: np.ndarray,
+    alloc_inv: np.ndarray,
+    rotor_thrust_max: float,
+    ideal: bool,
+    out: np.ndarray,
+) -> bool:
+    """Normalized motor commands (PX4 quad-X order, w = w_max * command) from [F, tau_x, tau_y, tau_z].
+
+    Saturation gives up yaw torque first (as PX4's mixer does), then clips to [0, 1]. In the ideal
+    model nothing is clipped and negative thrust maps to a negative command. Returns False (and
+    leaves ``out`` untouched) if the wrench is not finite, so a NaN never reaches a motor.
+    """
+    for k in range(4):
+        if not math.isfinite(wrench[k]):
+            return False
+    t = np.empty(4)
+    col = np.empty(4)
+    for j in range(4):
+        t[j] = alloc_inv[j, 0] * wrench[0] + alloc_inv[j, 1] * wrench[1] + alloc_inv[j, 2] * wrench[2]
+        col[j] = alloc_inv[j, 3] * wrench[3]
+    if not ideal:
+        scale = 1.0
+        for j in range(4):
+            full = t[j] + col[j]
+            if full > rotor_thrust_max and col[j] > 0.0:
+                scale = min(scale, max(0.0, (rotor_thrust_max - t[j]) / col[j]))
+            elif full < 0.0 and col[j] < 0.0:
+                scale = min(scale, max(0.0, -t[j] / col[j]))
+        for j in range(4):
+            tj = min(max(t[j] + scale * col[j], 0.0), rotor_thrust_max)
+            out[j] = math.sqrt(tj / rotor_thrust_max)
+    else:
+        for j in range(4):
+            tj = t[j] + col[j]
+            out[j] = math.copysign(math.sqrt(abs(tj) / rotor_thrust_max), tj)
+    return True

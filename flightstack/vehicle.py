@@ -1,0 +1,317 @@
+"""One vehicle's flight stack: a fixed-rate scheduler around the laws of :mod:`flightstack.laws`.
+
+``FlightStack.step(meas)`` is called at the attitude-loop rate and returns normalized motor
+commands; every ``attitude_hz / position_hz``-th call also runs the position loop (guidance, UDE,
+command conversion) and exchanges a packet with the peer. No sockets, files or clocks: the
+in-process harness, the SITL process and the offboard process all drive this same class.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+
+from flightstack import laws
+from flightstack.peer import PeerLink, PeerPacket
+from flightstack.trajectory import CH_L, CH_X, CH_Y, CH_YAW, CH_Z, Trajectory
+from ycable.airframe import allocation_matrix
+from ycable.config import ETA_CHANNELS, XI_CHANNELS, Gains, VehicleParams
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Measurements:
+    """State estimate handed to the flight stack each attitude tick (reused, never reallocated)."""
+
+    t_s: float = 0.0
+    pos_ned_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    vel_ned_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    euler_rad: np.ndarray = field(default_factory=lambda: np.zeros(3))  # phi, theta, psi (ZYX)
+    omega_b_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+def _finite(m: Measurements) -> bool:
+    return bool(
+        np.isfinite(m.pos_ned_m).all()
+        and np.isfinite(m.vel_ned_m_s).all()
+        and np.isfinite(m.euler_rad).all()
+        and np.isfinite(m.omega_b_rad_s).all()
+    )
+
+
+def _zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation of x' = a x + b u."""
+    n, m = a.shape[0], b.shape[1]
+    big = np.zeros((n + m, n + m))
+    big[:n, :n] = a
+    big[:n, n:] = b
+    e = scipy.linalg.expm(big * dt)
+    return e[:n, :n].copy(), e[:n, n:].copy()
+
+
+class FlightStack:
+    """Controller of vehicle 1 (global reference, source of L_d) or vehicle 2 (guidance law)."""
+
+    def __init__(
+        self,
+        vehicle_id: int,
+        vehicle: VehicleParams,
+        gains: Gains,
+        peer: PeerLink,
+        trajectory: Trajectory | None = None,
+        ude_enabled: bool = True,
+    ) -> None:
+        if vehicle_id not in (1, 2):
+            raise ValueError(f"vehicle_id must be 1 or 2, got {vehicle_id}")
+        if vehicle_id == 1 and trajectory is None:
+            raise ValueError("vehicle 1 needs the global reference trajectory")
+        if vehicle_id == 2 and trajectory is not None:
+            raise ValueError("vehicle 2 never sees the global reference (Figure 4)")
+        self.vehicle_id = vehicle_id
+        self.vehicle = vehicle
+        self.peer = peer
+        self.trajectory = trajectory
+        self.ude_enabled = ude_enabled
+        self.ratio = int(round(gains.attitude_hz / gains.position_hz))
+        self.dt_att_s = 1.0 / gains.attitude_hz
+        self.dt_pos_s = 1.0 / gains.position_hz
+        self.mass = vehicle.mass_kg
+        self.g = vehicle.gravity_m_s2
+        self.inertia = np.array(vehicle.inertia_kg_m2)
+        self.alloc_inv = np.linalg.inv(allocation_matrix(vehicle.rotor))
+        self.rotor_thrust_max = vehicle.rotor.max_rotor_thrust_n
+        self.ideal = vehicle.rotor.ideal
+        self.apply_gains(gains)
+
+        # --- state (all of it) ---
+        self.tick = 0
+        self.ude_xi_int = np.zeros(4)
+        self.ude_xi_rate0 = np.zeros(4)
+        self.ude_eta_int = np.zeros(2)
+        self.ude_eta_rate0 = np.zeros(2)
+        self.cmd_filter = np.zeros((2, 2))
+        self.lso = np.zeros(2)  # psi_1 estimate, psi_1' estimate (38)
+        self.lso_ready = False
+        self.hold_xi = np.zeros(4)
+        self.holding = False
+        self.peer_missing = 0
+        self.nan_rejects = 0
+        # --- per-tick values, kept for telemetry ---
+        self.xi = np.zeros(4)
+        self.xi_dot = np.zeros(4)
+        self.euler_dot = np.zeros(3)
+        self.xi_d = np.zeros(4)
+        self.xi_d_dot = np.zeros(4)
+        self.u_d = np.zeros(4)
+        self.offset = np.zeros((3, 4))
+        self.u_t = np.zeros(4)
+        self.u_c = np.zeros(4)
+        self.f_hat_xi = np.zeros(4)
+        self.u_xi = np.zeros(4)
+        self.conv = np.zeros(3)  # F, phi_d, theta_d
+        self.eta_ref = np.zeros((3, 2))  # filtered eta_d, eta_d', eta_d''
+        self.u_t_eta = np.zeros(2)
+        self.f_hat_eta = np.zeros(2)
+        self.u_eta = np.zeros(2)
+        self.wrench = np.zeros(4)
+        self.motors = np.zeros(4)
+        self.formation_size = np.zeros(3)
+        self.packet = PeerPacket(vehicle_id=vehicle_id)
+        self._eta = np.zeros(2)
+        self._eta_dot = np.zeros(2)
+        self._zero4 = np.zeros(4)
+
+    # ------------------------------------------------------------------------------------------
+    def apply_gains(self, gains: Gains) -> None:
+        """Load gains (at construction, or live: UDE integrals are rescaled so f_hat does not jump)."""
+        ch = gains.channels
+        self.gains = gains
+        self.kp_xi = np.array([ch[c].kp for c in XI_CHANNELS])
+        self.kd_xi = np.array([ch[c].kd for c in XI_CHANNELS])
+        self.alpha = np.array([ch[c].alpha for c in XI_CHANNELS])
+        self.beta = np.array([ch[c].beta for c in XI_CHANNELS])
+        self.kp_eta = np.array([ch[c].kp for c in ETA_CHANNELS])
+        self.kd_eta = np.array([ch[c].kd for c in ETA_CHANNELS])
+        new_t_xi = np.array([gains.ude_time_constant(c) for c in XI_CHANNELS])
+        new_t_eta = np.array([gains.ude_time_constant(c) for c in ETA_CHANNELS])
+        if hasattr(self, "t_xi"):  # bumpless: keep f_hat = (rate - rate0 - int) / T across the change
+            self.ude_xi_int[:] = self.xi_dot - self.ude_xi_rate0 - new_t_xi * self.f_hat_xi
+            self.ude_eta_int[:] = self._eta_dot - self.ude_eta_rate0 - new_t_eta * self.f_hat_eta
+        self.t_xi = new_t_xi
+        self.t_eta = new_t_eta
+        self.thrust_min = gains.min_thrust_ratio * self.vehicle.max_thrust_n
+        self.thrust_max = gains.max_thrust_ratio * self.vehicle.max_thrust_n
+        self.max_tilt = gains.max_tilt_rad
+        w, z = gains.att_ref_freq_rad_s, gains.att_ref_damping
+        self.filt_w2, self.filt_2zw = w * w, 2.0 * z * w
+        ad, bd = _zoh(np.array([[0.0, 1.0], [-w * w, -2 * z * w]]), np.array([[0.0], [w * w]]), self.dt_att_s)
+        self.filt_ad, self.filt_bd = ad, bd[:, 0].copy()
+        l1, l2 = gains.observer_l1, gains.observer_l2
+        self.lso_ad, self.lso_bd = _zoh(
+            np.array([[-l1, 1.0], [-l2, 0.0]]), np.array([[l1, 0.0], [l2, 1.0]]), self.dt_pos_s
+        )
+
+    def reset(self, meas: Measurements) -> None:
+        """Initialise all state from the first measurement and publish the tick -1 packet."""
+        self.tick = 0
+        self._read(meas)
+        self.ude_xi_int[:] = 0.0
+        self.ude_xi_rate0[:] = self.xi_dot
+        self.ude_eta_int[:] = 0.0
+        self.ude_eta_rate0[:] = self._eta_dot
+        self.cmd_filter[:, 0] = self._eta
+        self.cmd_filter[:, 1] = 0.0
+        self.lso_ready = False
+        self.holding = False
+        self.hold_xi[:] = self.xi
+        self.f_hat_xi[:] = 0.0
+        self.f_hat_eta[:] = 0.0
+        self.conv[0] = self.mass * self.g
+        self.conv[1:] = self._eta
+        if self.vehicle_id == 1:
+            assert self.trajectory is not None
+            self.formation_size[:] = self.trajectory.sample(meas.t_s)[CH_L]
+        self.u_t[:] = 0.0
+        self._publish(-1, meas.t_s)
+
+    def step(self, meas: Measurements) -> np.ndarray:
+        """One attitude tick (and, every ``ratio`` ticks, a position tick); returns motor commands.
+
+        A non-finite measurement is rejected: the state stays untouched and the last commands hold.
+        """
+        if not _finite(meas):
+            self.nan_rejects += 1
+            log.error("vehicle %d: non-finite measurement rejected at t=%.3f s", self.vehicle_id, meas.t_s)
+            self.tick += 1
+            return self.motors
+        self._read(meas)
+        if self.tick % self.ratio == 0:
+            self._position_tick(self.tick // self.ratio, meas.t_s)
+        self._attitude_tick()
+        self.tick += 1
+        return self.motors
+
+    # ------------------------------------------------------------------------------------------
+    def _read(self, meas: Measurements) -> None:
+        laws.euler_rates(meas.euler_rad, meas.omega_b_rad_s, self.euler_dot)
+        self.xi[0] = meas.euler_rad[2]
+        self.xi[1:] = meas.pos_ned_m
+        self.xi_dot[0] = self.euler_dot[2]
+        self.xi_dot[1:] = meas.vel_ned_m_s
+        self._eta[:] = meas.euler_rad[:2]
+        self._eta_dot[:] = self.euler_dot[:2]
+        self._euler = meas.euler_rad
+
+    def _position_tick(self, k: int, t_s: float) -> None:
+        peer = self.peer.receive(k - 1)
+        if peer is not None and not peer.is_valid():
+            peer = None
+        if peer is None:
+            self.peer_missing += 1
+        if self.vehicle_id == 1:
+            self._leader_terms(t_s, peer)
+        else:
+            self._follower_terms(peer)
+        # (54) UDE and (39) the robust input
+        if self.ude_enabled:
+            laws.ude_estimate(self.xi_dot, self.ude_xi_rate0, self.ude_xi_int, self.t_xi, self.f_hat_xi)
+        np.add(self.u_t, self.u_c, out=self.u_xi)
+        self.ude_xi_int += self.u_xi * self.dt_pos_s
+        self.u_xi -= self.f_hat_xi
+        laws.command_conversion(
+            self.u_xi, self._euler, self.mass, self.g, self.thrust_min, self.thrust_max, self.max_tilt, self.conv
+        )
+        self._publish(k, t_s)
+
+    def _leader_terms(self, t_s: float, peer: PeerPacket | None) -> None:
+        """Vehicle 1: global reference (29)-(31), tracking (42), cooperation (46)."""
+        assert self.trajectory is not None
+        ref = self.trajectory.sample(t_s)
+        for col, ch in enumerate((CH_YAW, CH_X, CH_Y, CH_Z)):
+            self.xi_d[col] = ref[ch, 0]
+            self.xi_d_dot[col] = ref[ch, 1]
+            self.u_d[col] = ref[ch, 2]
+        self.formation_size[:] = ref[CH_L]
+        L = ref[CH_L]
+        yaw = ref[CH_YAW]
+        laws.formation_offset(L[0], L[1], L[2], yaw[0], yaw[1], yaw[2], self.offset)
+        laws.tracking_term(self.u_d, self.xi_d, self.xi_d_dot, self.xi, self.xi_dot, self.kp_xi, self.kd_xi, self.u_t)
+        if peer is None:
+            self.u_c[:] = 0.0
+        else:
+            laws.cooperative_term(
+                peer.xi, peer.xi_dot, self.xi, self.xi_dot, self.offset, -1.0, self.alpha, self.beta, self.u_c
+            )
+
+    def _follower_terms(self, peer: PeerPacket | None) -> None:
+        """Vehicle 2: LSO (38), guidance law (34)-(37), tracking (44), cooperation (47)."""
+        if peer is None:
+            if not self.holding:
+                self.holding = True
+                self.hold_xi[:] = self.xi
+                log.warning("vehicle 2: no packet from vehicle 1, holding position %s", self.hold_xi[1:])
+            self.xi_d[:] = self.hold_xi
+            self.xi_d_dot[:] = 0.0
+            laws.tracking_term(
+                self._zero4, self.hold_xi, self._zero4, self.xi, self.xi_dot, self.kp_xi, self.kd_xi, self.u_t
+            )
+            self.u_c[:] = 0.0
+            return
+        if self.holding:
+            self.holding = False
+            log.warning("vehicle 2: vehicle 1 is back, resuming the formation")
+        psi1 = peer.xi[0]
+        u1_psi = peer.u_t[0]
+        if not self.lso_ready:
+            self.lso[0], self.lso[1] = psi1, peer.xi_dot[0]
+            self.lso_ready = True
+        # keep the estimate unwrapped next to psi_1 so the innovation is the wrapped error
+        self.lso[0] = psi1 - laws.wrap_pi(psi1 - self.lso[0])
+        z0, z1 = self.lso[0], self.lso[1]
+        self.lso[0] = self.lso_ad[0, 0] * z0 + self.lso_ad[0, 1] * z1 + self.lso_bd[0, 0] * psi1 + self.lso_bd[0, 1] * u1_psi
+        self.lso[1] = self.lso_ad[1, 0] * z0 + self.lso_ad[1, 1] * z1 + self.lso_bd[1, 0] * psi1 + self.lso_bd[1, 1] * u1_psi
+        self.formation_size[:] = peer.formation_size
+        L = peer.formation_size
+        # (35)-(37): psi_1 stands in for delta_d, the LSO for psi_1', u_1t^psi for psi_1''
+        laws.formation_offset(L[0], L[1], L[2], psi1, self.lso[1], u1_psi, self.offset)
+        # (34) local reference, kept for telemetry; (44) u_2t = xi_2d*'' = u_1t + Delta_2''
+        np.add(peer.xi, self.offset[0], out=self.xi_d)
+        np.add(peer.xi_dot, self.offset[1], out=self.xi_d_dot)
+        np.add(peer.u_t, self.offset[2], out=self.u_t)
+        laws.cooperative_term(
+            peer.xi, peer.xi_dot, self.xi, self.xi_dot, self.offset, 1.0, self.alpha, self.beta, self.u_c
+        )
+
+    def _attitude_tick(self) -> None:
+        """(43)/(45) with Remark 3's filtered derivatives, UDE (40), tau = J u (26), mixer."""
+        laws.command_filter_step(
+            self.cmd_filter, self.conv[1:], self.filt_ad, self.filt_bd, self.filt_w2, self.filt_2zw, self.eta_ref
+        )
+        laws.tracking_term(
+            self.eta_ref[2], self.eta_ref[0], self.eta_ref[1], self._eta, self._eta_dot, self.kp_eta, self.kd_eta, self.u_t_eta
+        )
+        if self.ude_enabled:
+            laws.ude_estimate(self._eta_dot, self.ude_eta_rate0, self.ude_eta_int, self.t_eta, self.f_hat_eta)
+        self.ude_eta_int += self.u_t_eta * self.dt_att_s
+        np.subtract(self.u_t_eta, self.f_hat_eta, out=self.u_eta)
+        self.wrench[0] = self.conv[0]
+        self.wrench[1] = self.inertia[0] * self.u_eta[0]
+        self.wrench[2] = self.inertia[1] * self.u_eta[1]
+        self.wrench[3] = self.inertia[2] * self.u_xi[0]
+        if not laws.mix(self.wrench, self.alloc_inv, self.rotor_thrust_max, self.ideal, self.motors):
+            self.nan_rejects += 1
+            log.error("vehicle %d: non-finite wrench %s, motor commands held", self.vehicle_id, self.wrench)
+
+    def _publish(self, k: int, t_s: float) -> None:
+        p = self.packet
+        p.seq = k
+        p.t_s = t_s
+        p.xi[:] = self.xi
+        p.xi_dot[:] = self.xi_dot
+        p.u_t[:] = self.u_t
+        p.formation_size[:] = self.formation_size
+        self.peer.publish(p)

@@ -1,0 +1,389 @@
+"""Numba kernels of the coupled two-quadrotor / Y-cable / payload physics.
+
+Pure functions over flat float64 arrays so that one RK4 step of the whole system is a single
+compiled call. Layout of the state vector ``y`` (all SI, NED, z down):
+
+=========  ==========================================================
+index      meaning
+=========  ==========================================================
+16*i+0..2  quadrotor i position in NED [m]                       (1)-(4)
+16*i+3..5  quadrotor i body-frame velocity V^B [m/s]              (1)
+16*i+6..8  ZYX Euler angles phi, theta, psi [rad]                 (6)
+16*i+9..11 body rates omega^B [rad/s]                             (5)
+16*i+12..15 rotor speeds of PX4 quad-X motors 1..4 [rad/s]
+32..35     payload swing alpha, beta [rad] and their rates [rad/s]
+=========  ==========================================================
+
+The payload model follows Section 2.3 of the paper (massless cables and knot, so the payload, the
+knot and both vehicles are coplanar) but is derived by Lagrange-d'Alembert for arbitrary vehicle
+motion, which corrects (16) and generalises (16)-(22); see docs/model.md.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ycable.airframe import MOTOR_DIR_X, MOTOR_DIR_Y, MOTOR_SPIN_SIGN, MOTOR_YAW_SIGN
+
+# --- state layout -------------------------------------------------------------------------------
+QUAD_STRIDE = 16
+POS, VEL_B, EUL, OMEGA_B, ROTOR = 0, 3, 6, 9, 12
+PAYLOAD = 32
+STATE_SIZE = 36
+
+# --- parameter vector layout -----------------------------------------------------------------
+P_MQ, P_MP, P_L, P_LQ = 0, 1, 2, 3
+P_JX, P_JY, P_JZ, P_JR = 4, 5, 6, 7
+P_KDRAG, P_G = 8, 9
+P_ARM, P_KF, P_KM, P_WMAX, P_TAU_M = 10, 11, 12, 13, 14
+P_IDEAL, P_RELEASED, P_FIX_QUADS, P_KDRAG_P = 15, 16, 17, 18
+PARAM_SIZE = 19
+
+# --- per-evaluation diagnostics written by the derivative ----------------------------------
+D_TENSION = 0  # T_p [N], positive when taut
+D_CABLE1 = 1  # 1..3: cable force on vehicle 1, NED [N]
+D_CABLE2 = 4  # 4..6: cable force on vehicle 2, NED [N]
+D_PAYLOAD_POS = 7  # 7..9
+D_PAYLOAD_VEL = 10  # 10..12
+D_ACC1 = 13  # 13..15: inertial acceleration of vehicle 1
+D_ACC2 = 16  # 16..18
+DIAG_SIZE = 19
+
+
+
+@njit(cache=True)
+def rot_body_to_ned(phi: float, theta: float, psi: float, R: np.ndarray) -> None:
+    """R_B^I of (4) for ZYX Euler angles, written into R (3x3)."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    R[0, 0] = ct * cp
+    R[0, 1] = sf * st * cp - sp * cf
+    R[0, 2] = cf * st * cp + sp * sf
+    R[1, 0] = ct * sp
+    R[1, 1] = sf * st * sp + cp * cf
+    R[1, 2] = cf * st * sp - cp * sf
+    R[2, 0] = -st
+    R[2, 1] = ct * sf
+    R[2, 2] = ct * cf
+
+
+@njit(cache=True)
+def rotor_thrusts(w: np.ndarray, kf: float, out: np.ndarray) -> None:
+    """Per-rotor thrust k_f*w*|w| [N] (the signed form only matters in the ideal model)."""
+    for j in range(4):
+        out[j] = kf * w[j] * abs(w[j])
+
+
+@njit(cache=True)
+def payload_kinematics(
+    P1: np.ndarray,
+    P2: np.ndarray,
+    V1: np.ndarray,
+    V2: np.ndarray,
+    alpha: float,
+    beta: float,
+    dalpha: float,
+    dbeta: float,
+    l: float,
+    lq: float,
+    out: np.ndarray,
+) -> None:
+    """Payload position/velocity and the affine map of its acceleration (docs/model.md, K1-K6).
+
+    The payload sits at p = O + R_F(delta, gamma) p_F(alpha, beta, L) with O the vehicles' midpoint,
+    R_F the frame L_1 (y along AB towards vehicle 1, z perpendicular to AB in the vertical plane,
+    down) and p_F = [r sin a, -l sin b, r cos a], r = sqrt(lq^2 - L^2/4) + l cos b, (14)-(15).
+    Its acceleration is exactly  p'' = JP1 P1'' + JP2 P2'' + Ja a'' + Jb b'' + h.
+
+    ``out`` (length 46) receives: p[0:3], v_p[3:6], n_c[6:9] (unit, payload to knot), Ja[9:12],
+    Jb[12:15], JP1[15:24] (row-major 3x3), JP2[24:33], h[33:36], L[36], delta[37], gamma[38],
+    lambda/2 [39], r [40].
+    """
+    dx = P1[0] - P2[0]
+    dy = P1[1] - P2[1]
+    dz = P1[2] - P2[2]
+    L = math.sqrt(dx * dx + dy * dy + dz * dz)
+    nx, ny, nz = dx / L, dy / L, dz / L
+    cg = math.sqrt(nx * nx + ny * ny)
+    sg = nz
+    delta = math.atan2(-nx, ny)
+    cd, sd = math.cos(delta), math.sin(delta)
+    # frame L_1 axes in NED: x1 = R_z(delta) e_x, y1 = n, z1 = R_z(delta) [0, -sg, cg]
+    x1 = (cd, sd, 0.0)
+    y1 = (nx, ny, nz)
+    z1 = (sd * sg, -cd * sg, cg)
+
+    ddx = V1[0] - V2[0]
+    ddy = V1[1] - V2[1]
+    ddz = V1[2] - V2[2]
+    # d' expressed in F: v_F = (-L cg delta', L', L gamma')
+    vfx = x1[0] * ddx + x1[1] * ddy
+    vfy = y1[0] * ddx + y1[1] * ddy + y1[2] * ddz
+    vfz = z1[0] * ddx + z1[1] * ddy + z1[2] * ddz
+    Ld = vfy
+    dd = -vfx / (L * cg)  # delta'
+    gd = vfz / L  # gamma'
+    # frame angular velocity in F coordinates
+    wx, wy, wz = gd, dd * sg, dd * cg
+    # bias part (d'' = 0) of v_F' = R_F^T d'' - w x v_F
+    bvx = -(wy * vfz - wz * vfy)
+    bvy = -(wz * vfx - wx * vfz)
+    bvz = -(wx * vfy - wy * vfx)
+    Ldd_b = bvy
+    gdd_b = (bvz - Ld * gd) / L
+    ddd_b = -(bvx + Ld * cg * dd - L * sg * gd * dd) / (L * cg)
+    # bias part of the frame's angular acceleration (in F)
+    awx = gdd_b
+    awy = ddd_b * sg + dd * gd * cg
+    awz = ddd_b * cg - dd * gd * sg
+
+    # payload in F
+    c = math.sqrt(lq * lq - 0.25 * L * L)  # knot below the midpoint, (15)
+    c_L = -L / (4.0 * c)
+    c_LL = -1.0 / (4.0 * c) - L * L / (16.0 * c * c * c)
+    sa, ca = math.sin(alpha), math.cos(alpha)
+    sb, cb = math.sin(beta), math.cos(beta)
+    r = c + l * cb
+    pfx, pfy, pfz = r * sa, -l * sb, r * ca
+    # partial derivatives of p_F
+    pa = (r * ca, 0.0, -r * sa)
+    pb = (-l * sb * sa, -l * cb, -l * sb * ca)
+    pL = (c_L * sa, 0.0, c_L * ca)
+    # relative velocity in F
+    rd = -l * sb * dbeta + c_L * Ld
+    vrx = pa[0] * dalpha + pb[0] * dbeta + pL[0] * Ld
+    vry = pb[1] * dbeta
+    vrz = pa[2] * dalpha + pb[2] * dbeta + pL[2] * Ld
+    # bias of relative acceleration in F (alpha'' = beta'' = 0, L'' = its bias part)
+    rdd_b = -l * cb * dbeta * dbeta + c_L * Ldd_b + c_LL * Ld * Ld
+    arx = rdd_b * sa + 2.0 * rd * ca * dalpha - r * sa * dalpha * dalpha
+    ary = l * sb * dbeta * dbeta
+    arz = rdd_b * ca - 2.0 * rd * sa * dalpha - r * ca * dalpha * dalpha
+    # w x p_F, w x (w x p_F), 2 w x v_rel, aw x p_F
+    wpx = wy * pfz - wz * pfy
+    wpy = wz * pfx - wx * pfz
+    wpz = wx * pfy - wy * pfx
+    wwpx = wy * wpz - wz * wpy
+    wwpy = wz * wpx - wx * wpz
+    wwpz = wx * wpy - wy * wpx
+    cvx = 2.0 * (wy * vrz - wz * vry)
+    cvy = 2.0 * (wz * vrx - wx * vrz)
+    cvz = 2.0 * (wx * vry - wy * vrx)
+    apx = awy * pfz - awz * pfy
+    apy = awz * pfx - awx * pfz
+    apz = awx * pfy - awy * pfx
+    hfx = apx + wwpx + cvx + arx
+    hfy = apy + wwpy + cvy + ary
+    hfz = apz + wwpz + cvz + arz
+
+    # rotate F -> NED: v_N = x1*v0 + y1*v1 + z1*v2
+    for k in range(3):
+        rho_k = x1[k] * pfx + y1[k] * pfy + z1[k] * pfz
+        out[k] = 0.5 * (P1[k] + P2[k]) + rho_k
+        out[3 + k] = 0.5 * (V1[k] + V2[k]) + x1[k] * (wpx + vrx) + y1[k] * (wpy + vry) + z1[k] * (wpz + vrz)
+        out[6 + k] = -(x1[k] * cb * sa - y1[k] * sb + z1[k] * cb * ca)
+        out[9 + k] = x1[k] * pa[0] + z1[k] * pa[2]
+        out[12 + k] = x1[k] * pb[0] + y1[k] * pb[1] + z1[k] * pb[2]
+        out[33 + k] = x1[k] * hfx + y1[k] * hfy + z1[k] * hfz
+
+    # dp/dd = (e_z x rho) d(delta)/dd + (x1 x rho) d(gamma)/dd + R_F p_L dL/dd
+    rho0 = x1[0] * pfx + y1[0] * pfy + z1[0] * pfz
+    rho1 = x1[1] * pfx + y1[1] * pfy + z1[1] * pfz
+    rho2 = x1[2] * pfx + y1[2] * pfy + z1[2] * pfz
+    ez_x_rho = (-rho1, rho0, 0.0)
+    x1_x_rho = (x1[1] * rho2 - x1[2] * rho1, x1[2] * rho0 - x1[0] * rho2, x1[0] * rho1 - x1[1] * rho0)
+    pLn = (x1[0] * pL[0] + z1[0] * pL[2], x1[1] * pL[0] + z1[1] * pL[2], x1[2] * pL[0] + z1[2] * pL[2])
+    inv_Lcg = 1.0 / (L * cg)
+    for a in range(3):
+        for b in range(3):
+            dpdd = -ez_x_rho[a] * x1[b] * inv_Lcg + x1_x_rho[a] * z1[b] / L + pLn[a] * y1[b]
+            eye = 0.5 if a == b else 0.0
+            out[15 + 3 * a + b] = eye + dpdd
+            out[24 + 3 * a + b] = eye - dpdd
+    out[36] = L
+    out[37] = delta
+    out[38] = math.asin(sg)
+    out[39] = math.asin(min(1.0, 0.5 * L / lq))
+    out[40] = r
+
+
+@njit(cache=True)
+def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray, diag: np.ndarray) -> None:
+    """dy/dt of the whole system for rotor-speed commands w_cmd[8] (vehicle 1 then 2) [rad/s]."""
+    mq = prm[P_MQ]
+    mp = prm[P_MP]
+    g = prm[P_G]
+    kdrag = prm[P_KDRAG]
+    released = prm[P_RELEASED] > 0.5
+    fixed = prm[P_FIX_QUADS] > 0.5
+    R = np.empty((2, 3, 3))
+    Fapp = np.zeros((2, 3))  # applied inertial force without the cable [N]
+    V_ned = np.zeros((2, 3))
+    thrust = np.empty(4)
+    for i in range(2):
+        o = QUAD_STRIDE * i
+        rot_body_to_ned(y[o + EUL], y[o + EUL + 1], y[o + EUL + 2], R[i])
+        for k in range(3):
+            V_ned[i, k] = R[i, k, 0] * y[o + VEL_B] + R[i, k, 1] * y[o + VEL_B + 1] + R[i, k, 2] * y[o + VEL_B + 2]
+        rotor_thrusts(y[o + ROTOR : o + ROTOR + 4], prm[P_KF], thrust)
+        F = thrust[0] + thrust[1] + thrust[2] + thrust[3]
+        speed = math.sqrt(V_ned[i, 0] ** 2 + V_ned[i, 1] ** 2 + V_ned[i, 2] ** 2)
+        for k in range(3):
+            # thrust along -z_B, gravity, air drag (3)
+            Fapp[i, k] = -F * R[i, k, 2] - 0.5 * kdrag * speed * V_ned[i, k]
+        Fapp[i, 2] += mq * g
+
+    acc = np.zeros((2, 3))
+    cable = np.zeros((2, 3))
+    pk = np.empty(46)
+    P1 = y[0:3]
+    P2 = y[QUAD_STRIDE : QUAD_STRIDE + 3]
+    alpha, beta, dalpha, dbeta = y[PAYLOAD], y[PAYLOAD + 1], y[PAYLOAD + 2], y[PAYLOAD + 3]
+    payload_kinematics(P1, P2, V_ned[0], V_ned[1], alpha, beta, dalpha, dbeta, prm[P_L], prm[P_LQ], pk)
+    Tp = 0.0
+    if released:
+        for i in range(2):
+            for k in range(3):
+                acc[i, k] = 0.0 if fixed else Fapp[i, k] / mq
+        dy[PAYLOAD : PAYLOAD + 4] = 0.0
+    else:
+        speed_p = math.sqrt(pk[3] ** 2 + pk[4] ** 2 + pk[5] ** 2)
+        b = np.empty(3)
+        w = np.empty(3)
+        g1 = np.empty(3)
+        g2 = np.empty(3)
+        for k in range(3):  # g_i = JP_i^T n_c: cable force direction on vehicle i per newton of T_p
+            g1[k] = pk[15 + k] * pk[6] + pk[18 + k] * pk[7] + pk[21 + k] * pk[8]
+            g2[k] = pk[24 + k] * pk[6] + pk[27 + k] * pk[7] + pk[30 + k] * pk[8]
+        ratio = 0.0 if fixed else mp / mq
+        for k in range(3):
+            # b = G + F_Dp - m_p h - (m_p/m_q) sum_i JP_i F_i ; w = n_c + (m_p/m_q) sum_i JP_i g_i
+            jf = 0.0
+            jg = 0.0
+            for m in range(3):
+                jf += pk[15 + 3 * k + m] * Fapp[0, m] + pk[24 + 3 * k + m] * Fapp[1, m]
+                jg += pk[15 + 3 * k + m] * g1[m] + pk[24 + 3 * k + m] * g2[m]
+            b[k] = -0.5 * prm[P_KDRAG_P] * speed_p * pk[3 + k] - mp * pk[33 + k] - ratio * jf
+            w[k] = pk[6 + k] + ratio * jg
+        b[2] += mp * g
+        ncb = pk[6] * b[0] + pk[7] * b[1] + pk[8] * b[2]
+        ncw = pk[6] * w[0] + pk[7] * w[1] + pk[8] * w[2]
+        Tp = -ncb / ncw
+        ja2 = pk[9] ** 2 + pk[10] ** 2 + pk[11] ** 2
+        jb2 = pk[12] ** 2 + pk[13] ** 2 + pk[14] ** 2
+        ra = 0.0
+        rb = 0.0
+        for k in range(3):
+            s = b[k] + Tp * w[k]
+            ra += pk[9 + k] * s
+            rb += pk[12 + k] * s
+        dy[PAYLOAD] = dalpha
+        dy[PAYLOAD + 1] = dbeta
+        dy[PAYLOAD + 2] = ra / (mp * ja2)
+        dy[PAYLOAD + 3] = rb / (mp * jb2)
+        for k in range(3):
+            cable[0, k] = -Tp * g1[k]
+            cable[1, k] = -Tp * g2[k]
+            for i in range(2):
+                acc[i, k] = 0.0 if fixed else (Fapp[i, k] + cable[i, k]) / mq
+
+    Jx, Jy, Jz, Jr = prm[P_JX], prm[P_JY], prm[P_JZ], prm[P_JR]
+    arm = prm[P_ARM]
+    kf, km = prm[P_KF], prm[P_KM]
+    ideal = prm[P_IDEAL] > 0.5
+    for i in range(2):
+        o = QUAD_STRIDE * i
+        u, v, wv = y[o + VEL_B], y[o + VEL_B + 1], y[o + VEL_B + 2]
+        p, q, rr = y[o + OMEGA_B], y[o + OMEGA_B + 1], y[o + OMEGA_B + 2]
+        phi, theta = y[o + EUL], y[o + EUL + 1]
+        Ri = R[i]
+        # position kinematics and (1) written as V^B' = R^T a - omega x V^B
+        for k in range(3):
+            dy[o + POS + k] = 0.0 if fixed else V_ned[i, k]
+        ab0 = Ri[0, 0] * acc[i, 0] + Ri[1, 0] * acc[i, 1] + Ri[2, 0] * acc[i, 2]
+        ab1 = Ri[0, 1] * acc[i, 0] + Ri[1, 1] * acc[i, 1] + Ri[2, 1] * acc[i, 2]
+        ab2 = Ri[0, 2] * acc[i, 0] + Ri[1, 2] * acc[i, 1] + Ri[2, 2] * acc[i, 2]
+        if fixed:
+            dy[o + VEL_B : o + VEL_B + 3] = 0.0
+        else:
+            dy[o + VEL_B] = ab0 + v * rr - wv * q
+            dy[o + VEL_B + 1] = ab1 + wv * p - u * rr
+            dy[o + VEL_B + 2] = ab2 + u * q - v * p
+        # Euler kinematics (6)
+        sf, cf = math.sin(phi), math.cos(phi)
+        ct, tt = math.cos(theta), math.tan(theta)
+        dy[o + EUL] = p + tt * (q * sf + rr * cf)
+        dy[o + EUL + 1] = q * cf - rr * sf
+        dy[o + EUL + 2] = (q * sf + rr * cf) / ct
+        # rotor torques (quad-X) and gyroscopic term, (5)
+        rotor_thrusts(y[o + ROTOR : o + ROTOR + 4], kf, thrust)
+        tx = 0.0
+        ty = 0.0
+        tz = 0.0
+        Om = 0.0
+        for j in range(4):
+            tx -= arm * MOTOR_DIR_Y[j] * thrust[j]
+            ty += arm * MOTOR_DIR_X[j] * thrust[j]
+            tz += MOTOR_YAW_SIGN[j] * (km / kf) * thrust[j]
+            Om += MOTOR_SPIN_SIGN[j] * y[o + ROTOR + j]
+        if fixed:
+            dy[o + OMEGA_B : o + OMEGA_B + 3] = 0.0
+            dy[o + EUL : o + EUL + 3] = 0.0
+        else:
+            dy[o + OMEGA_B] = (tx + (Jy - Jz) * q * rr - Jr * q * Om) / Jx
+            dy[o + OMEGA_B + 1] = (ty + (Jz - Jx) * p * rr + Jr * p * Om) / Jy
+            dy[o + OMEGA_B + 2] = (tz + (Jx - Jy) * p * q) / Jz
+        # first-order motor lag; the ideal model sets the speed directly between steps
+        for j in range(4):
+            dy[o + ROTOR + j] = 0.0 if ideal else (w_cmd[4 * i + j] - y[o + ROTOR + j]) / prm[P_TAU_M]
+
+    diag[D_TENSION] = Tp
+    for k in range(3):
+        diag[D_CABLE1 + k] = cable[0, k]
+        diag[D_CABLE2 + k] = cable[1, k]
+        diag[D_PAYLOAD_POS + k] = pk[k]
+        diag[D_PAYLOAD_VEL + k] = pk[3 + k]
+        diag[D_ACC1 + k] = acc[0, k]
+        diag[D_ACC2 + k] = acc[1, k]
+
+
+@njit(cache=True)
+def rk4_steps(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dt: float, n: int, diag: np.ndarray) -> float:
+    """Advance y in place by n fixed RK4 steps of dt with rotor commands held; return min T_p seen.
+
+    ``diag`` holds the diagnostics of the final state on return.
+    """
+    k1 = np.empty(STATE_SIZE)
+    k2 = np.empty(STATE_SIZE)
+    k3 = np.empty(STATE_SIZE)
+    k4 = np.empty(STATE_SIZE)
+    tmp = np.empty(STATE_SIZE)
+    d = np.empty(DIAG_SIZE)
+    min_tp = np.inf
+    if prm[P_IDEAL] > 0.5:
+        for i in range(2):
+            for j in range(4):
+                y[QUAD_STRIDE * i + ROTOR + j] = w_cmd[4 * i + j]
+    for _ in range(n):
+        derivative(y, w_cmd, prm, k1, d)
+        if d[D_TENSION] < min_tp:
+            min_tp = d[D_TENSION]
+        for m in range(STATE_SIZE):
+            tmp[m] = y[m] + 0.5 * dt * k1[m]
+        derivative(tmp, w_cmd, prm, k2, d)
+        for m in range(STATE_SIZE):
+            tmp[m] = y[m] + 0.5 * dt * k2[m]
+        derivative(tmp, w_cmd, prm, k3, d)
+        for m in range(STATE_SIZE):
+            tmp[m] = y[m] + dt * k3[m]
+        derivative(tmp, w_cmd, prm, k4, d)
+        for m in range(STATE_SIZE):
+            y[m] += dt / 6.0 * (k1[m] + 2.0 * k2[m] + 2.0 * k3[m] + k4[m])
+    derivative(y, w_cmd, prm, k1, diag)
+    if diag[D_TENSION] < min_tp:
+        min_tp = diag[D_TENSION]
+    return min_tp

@@ -1,0 +1,172 @@
+"""The physics of both vehicles, the Y cable and the payload behind a small stepping API.
+
+The plant owns the state; harnesses feed it normalized motor commands (PX4 quad-X order) and read
+measurements and ground truth back. Rotor speed = w_max * command (clipped to [0, 1] unless the
+rotor model is ``ideal``), thrust k_f w^2.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim_plant import dynamics as dyn
+from ycable.config import VehicleParams
+
+
+def param_vector(vp: VehicleParams, fix_quads: bool = False) -> np.ndarray:
+    """Pack the typed parameters into the flat vector the compiled kernels read."""
+    prm = np.zeros(dyn.PARAM_SIZE)
+    prm[dyn.P_MQ] = vp.mass_kg
+    prm[dyn.P_MP] = vp.payload_mass_kg
+    prm[dyn.P_L] = vp.lower_cable_m
+    prm[dyn.P_LQ] = vp.upper_cable_m
+    prm[dyn.P_JX], prm[dyn.P_JY], prm[dyn.P_JZ] = vp.inertia_kg_m2
+    prm[dyn.P_JR] = vp.rotor_inertia_kg_m2
+    prm[dyn.P_KDRAG] = vp.drag_coeff_kg_m
+    prm[dyn.P_KDRAG_P] = vp.payload_drag_coeff_kg_m
+    prm[dyn.P_G] = vp.gravity_m_s2
+    r = vp.rotor
+    prm[dyn.P_ARM] = r.arm_length_m
+    prm[dyn.P_KF] = r.thrust_coeff
+    prm[dyn.P_KM] = r.torque_coeff
+    prm[dyn.P_WMAX] = r.max_speed_rad_s
+    prm[dyn.P_TAU_M] = r.time_constant_s
+    prm[dyn.P_IDEAL] = 1.0 if r.ideal else 0.0
+    prm[dyn.P_FIX_QUADS] = 1.0 if fix_quads else 0.0
+    return prm
+
+
+class Plant:
+    """Two quadrotors and the Y-cable payload, integrated with fixed-step RK4 at ``rate_hz``."""
+
+    def __init__(
+        self,
+        vehicle: VehicleParams,
+        pos1_ned_m: tuple[float, float, float],
+        pos2_ned_m: tuple[float, float, float],
+        rate_hz: float = 1000.0,
+        fix_quads: bool = False,
+    ) -> None:
+        self.vehicle = vehicle
+        self.dt_s = 1.0 / rate_hz
+        self.prm = param_vector(vehicle, fix_quads)
+        self.y = np.zeros(dyn.STATE_SIZE)
+        self.diag = np.zeros(dyn.DIAG_SIZE)
+        self.w_cmd = np.zeros(8)
+        self.t_s = 0.0
+        self.steps = 0
+        self.slack_events = 0
+        self.slack_time_s = 0.0
+        self._slack = False
+        self.min_tension_n = math.inf
+        self.y[0:3] = pos1_ned_m
+        self.y[dyn.QUAD_STRIDE : dyn.QUAD_STRIDE + 3] = pos2_ned_m
+        hover_w = math.sqrt((vehicle.mass_kg + 0.5 * vehicle.payload_mass_kg) * vehicle.gravity_m_s2 / (4 * vehicle.rotor.thrust_coeff))
+        for i in range(2):
+            o = dyn.QUAD_STRIDE * i + dyn.ROTOR
+            self.y[o : o + 4] = hover_w
+            self.w_cmd[4 * i : 4 * i + 4] = hover_w
+        self.hover_command = hover_w / vehicle.rotor.max_speed_rad_s
+        self._refresh()
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def set_motor_commands(self, vehicle_index: int, commands: np.ndarray) -> None:
+        """Normalized commands [0, 1] of vehicle 0 or 1; non-finite values are replaced by 0."""
+        w_max = self.vehicle.rotor.max_speed_rad_s
+        ideal = self.vehicle.rotor.ideal
+        for j in range(4):
+            c = float(commands[j])
+            if not math.isfinite(c):
+                c = 0.0
+            if not ideal:
+                c = min(max(c, 0.0), 1.0)
+            self.w_cmd[4 * vehicle_index + j] = w_max * c
+
+    def release_payload(self) -> None:
+        """Open the release hook: the payload drops and the cables go limp."""
+        self.prm[dyn.P_RELEASED] = 1.0
+        self._refresh()
+
+    @property
+    def released(self) -> bool:
+        return self.prm[dyn.P_RELEASED] > 0.5
+
+    def step(self, n: int = 1) -> None:
+        """Advance n physics steps with the commands held (zero-order hold)."""
+        min_tp = dyn.rk4_steps(self.y, self.w_cmd, self.prm, self.dt_s, n, self.diag)
+        self.steps += n
+        self.t_s = self.steps * self.dt_s
+        if not self.released:
+            self.min_tension_n = min(self.min_tension_n, min_tp)
+            slack = min_tp <= 0.0
+            if slack and not self._slack:
+                self.slack_events += 1
+            if slack:
+                self.slack_time_s += n * self.dt_s
+            self._slack = slack
+
+    def _refresh(self) -> None:
+        dyn.rk4_steps(self.y, self.w_cmd, self.prm, self.dt_s, 0, self.diag)
+
+    # -- outputs --------------------------------------------------------------------------------
+    @property
+    def slack(self) -> bool:
+        return self._slack
+
+    def quad_state(self, i: int) -> np.ndarray:
+        o = dyn.QUAD_STRIDE * i
+        return self.y[o : o + dyn.QUAD_STRIDE]
+
+    def pos_ned(self, i: int) -> np.ndarray:
+        o = dyn.QUAD_STRIDE * i
+        return self.y[o : o + 3]
+
+    def euler(self, i: int) -> np.ndarray:
+        o = dyn.QUAD_STRIDE * i + dyn.EUL
+        return self.y[o : o + 3]
+
+    def omega_b(self, i: int) -> np.ndarray:
+        o = dyn.QUAD_STRIDE * i + dyn.OMEGA_B
+        return self.y[o : o + 3]
+
+    def vel_ned(self, i: int, out: np.ndarray) -> np.ndarray:
+        R = np.empty((3, 3))
+        e = self.euler(i)
+        dyn.rot_body_to_ned(e[0], e[1], e[2], R)
+        o = dyn.QUAD_STRIDE * i + dyn.VEL_B
+        np.dot(R, self.y[o : o + 3], out=out)
+        return out
+
+    @property
+    def alpha(self) -> float:
+        return float(self.y[dyn.PAYLOAD])
+
+    @property
+    def beta(self) -> float:
+        return float(self.y[dyn.PAYLOAD + 1])
+
+    @property
+    def tension_n(self) -> float:
+        return float(self.diag[dyn.D_TENSION])
+
+    @property
+    def formation_size_m(self) -> float:
+        return float(np.linalg.norm(self.pos_ned(0) - self.pos_ned(1)))
+
+    def cable_force_ned(self, i: int) -> np.ndarray:
+        o = dyn.D_CABLE1 if i == 0 else dyn.D_CABLE2
+        return self.diag[o : o + 3]
+
+    def accel_ned(self, i: int) -> np.ndarray:
+        o = dyn.D_ACC1 if i == 0 else dyn.D_ACC2
+        return self.diag[o : o + 3]
+
+    @property
+    def payload_pos_ned(self) -> np.ndarray:
+        return self.diag[dyn.D_PAYLOAD_POS : dyn.D_PAYLOAD_POS + 3]
+
+    @property
+    def payload_vel_ned(self) -> np.ndarray:
+        return self.diag[dyn.D_PAYLOAD_VEL : dyn.D_PAYLOAD_VEL + 3]

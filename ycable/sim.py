@@ -1,0 +1,236 @@
+"""The in-process harness: one plant, two flight stacks and an in-process peer bus in one loop.
+
+Per attitude tick: measurements out of the plant -> each flight stack -> motor commands into the
+plant -> the plant sub-steps to the next tick. The SITL harness drives the same classes over
+MAVLink and Zenoh; nothing here is law or physics.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from flightstack.peer import InProcessPeerBus
+from flightstack.trajectory import CH_L, CH_X, CH_Y, CH_YAW, CH_Z, Trajectory
+from flightstack.vehicle import FlightStack, Measurements
+from sim_plant.plant import Plant
+from ycable.config import ETA_CHANNELS, XI_CHANNELS, Gains, VehicleParams
+from ycable.scenario import Scenario
+
+# timeseries columns: the README documents each with its unit
+BASE_COLUMNS = [
+    "t_s",
+    "q1_x_m", "q1_y_m", "q1_z_m",
+    "q2_x_m", "q2_y_m", "q2_z_m",
+    "q1_roll_rad", "q1_pitch_rad", "q1_yaw_rad",
+    "q2_roll_rad", "q2_pitch_rad", "q2_yaw_rad",
+    "q1_vx_m_s", "q1_vy_m_s", "q1_vz_m_s",
+    "q2_vx_m_s", "q2_vy_m_s", "q2_vz_m_s",
+    "alpha_rad", "beta_rad", "tension_n", "slack",
+    "payload_x_m", "payload_y_m", "payload_z_m",
+    "L_m", "L_d_m",
+    "ref_x_m", "ref_y_m", "ref_z_m", "ref_yaw_rad",
+    "q1_thrust_n", "q2_thrust_n",
+]  # fmt: skip
+UDE_CHANNELS = XI_CHANNELS + ETA_CHANNELS
+UDE_UNITS = {"psi": "rad_s2", "x": "m_s2", "y": "m_s2", "z": "m_s2", "phi": "rad_s2", "theta": "rad_s2"}
+FHAT_COLUMNS = [f"q{i}_fhat_{c}_{UDE_UNITS[c]}" for i in (1, 2) for c in UDE_CHANNELS]
+FTRUE_COLUMNS = [f"q{i}_ftrue_{c}_m_s2" for i in (1, 2) for c in ("x", "y", "z")]
+COLUMNS = BASE_COLUMNS + FHAT_COLUMNS + FTRUE_COLUMNS
+
+
+@dataclass
+class RunResult:
+    columns: list[str]
+    data: np.ndarray  # (samples, columns)
+    summary: dict[str, object] = field(default_factory=dict)
+
+    def col(self, name: str) -> np.ndarray:
+        return self.data[:, self.columns.index(name)]
+
+
+def _ticks_ratio(fast: float, slow: float, what: str) -> int:
+    r = fast / slow
+    if abs(r - round(r)) > 1e-9 or round(r) < 1:
+        raise ValueError(f"{what}: {fast:g} Hz is not a multiple of {slow:g} Hz")
+    return int(round(r))
+
+
+class Simulation:
+    """Scenario + vehicle + gains -> a deterministic in-process run."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        vehicle: VehicleParams,
+        gains: Gains,
+        ude_enabled: bool = True,
+        rate_scale: float = 1.0,
+    ) -> None:
+        if scenario.reference.formation_size_m >= 2 * vehicle.upper_cable_m:
+            raise ValueError("formation size must be below twice the upper cable length")
+        self.scenario = scenario
+        self.vehicle = vehicle
+        if rate_scale != 1.0:  # the discretisation check: every rate times rate_scale
+            gains = Gains(
+                **{**gains.__dict__, "attitude_hz": gains.attitude_hz * rate_scale, "position_hz": gains.position_hz * rate_scale}
+            )
+        self.gains = gains
+        plant_hz = scenario.plant_rate_hz * rate_scale
+        self.substeps = _ticks_ratio(plant_hz, gains.attitude_hz, "plant rate vs attitude rate")
+        self.log_every = _ticks_ratio(gains.attitude_hz, scenario.log_rate_hz, "attitude rate vs log rate")
+        self.plant = Plant(vehicle, scenario.pos1_ned_m, scenario.pos2_ned_m, plant_hz)
+        self.bus = InProcessPeerBus()
+        self.trajectory = Trajectory(scenario.reference)
+        self.ref_log = Trajectory(scenario.reference)  # the harness's own copy, for logging only
+        self.stacks = [
+            FlightStack(1, vehicle, gains, self.bus.link(1), self.trajectory, ude_enabled),
+            FlightStack(2, vehicle, gains, self.bus.link(2), None, ude_enabled),
+        ]
+        self.meas = [Measurements(), Measurements()]
+
+    def measure(self, i: int) -> Measurements:
+        """Perfect state measurement of vehicle i (index 0/1), like a mocap/odometry feed."""
+        m = self.meas[i]
+        m.t_s = self.plant.t_s
+        m.pos_ned_m[:] = self.plant.pos_ned(i)
+        self.plant.vel_ned(i, m.vel_ned_m_s)
+        m.euler_rad[:] = self.plant.euler(i)
+        m.omega_b_rad_s[:] = self.plant.omega_b(i)
+        return m
+
+    def run(self, progress: Callable[[float], None] | None = None) -> RunResult:
+        sc = self.scenario
+        n_ticks = int(round(sc.duration_s * self.gains.attitude_hz))
+        n_log = n_ticks // self.log_every + 1
+        data = np.full((n_log, len(COLUMNS)), np.nan)
+        for i, fs in enumerate(self.stacks):
+            fs.reset(self.measure(i))
+        row = 0
+        wall0 = time.perf_counter()
+        progress_every = max(1, n_ticks // 100)
+        for tick in range(n_ticks + 1):
+            for i, fs in enumerate(self.stacks):
+                motors = fs.step(self.measure(i))
+                self.plant.set_motor_commands(i, motors)
+            if tick % self.log_every == 0 and row < n_log:
+                self._log(data[row])
+                row += 1
+            if tick == n_ticks:
+                break
+            self.plant.step(self.substeps)
+            if progress is not None and tick % progress_every == 0:
+                progress(tick / n_ticks)
+        wall = time.perf_counter() - wall0
+        result = RunResult(list(COLUMNS), data[:row])
+        result.summary = summarize(result, self, wall)
+        return result
+
+    def _log(self, r: np.ndarray) -> None:
+        p = self.plant
+        ref = self.ref_log.sample(p.t_s)
+        vel = np.empty(3)
+        k = 0
+
+        def put(*vals: float) -> None:
+            nonlocal k
+            for v in vals:
+                r[k] = v
+                k += 1
+
+        put(p.t_s)
+        put(*p.pos_ned(0))
+        put(*p.pos_ned(1))
+        put(*p.euler(0))
+        put(*p.euler(1))
+        put(*p.vel_ned(0, vel))
+        put(*p.vel_ned(1, vel))
+        put(p.alpha, p.beta, p.tension_n, 1.0 if p.slack else 0.0)
+        put(*p.payload_pos_ned)
+        put(p.formation_size_m, ref[CH_L, 0])
+        put(ref[CH_X, 0], ref[CH_Y, 0], ref[CH_Z, 0], ref[CH_YAW, 0])
+        put(self.stacks[0].conv[0], self.stacks[1].conv[0])
+        for fs in self.stacks:
+            put(*fs.f_hat_xi, *fs.f_hat_eta)
+        m = self.vehicle.mass_kg
+        kd = self.vehicle.drag_coeff_kg_m
+        for i in range(2):
+            v = p.vel_ned(i, vel)
+            drag = -0.5 * kd * float(np.linalg.norm(v)) * v
+            put(*((p.cable_force_ned(i) + drag) / m))
+
+
+def summarize(res: RunResult, sim: Simulation, wall_s: float) -> dict[str, object]:
+    """The run's figures: formation-size error, tracking errors, swing, slack, timing."""
+    t = res.col("t_s")
+    L_err = res.col("L_m") - res.col("L_d_m")
+    tail = t >= t[-1] - min(5.0, 0.1 * t[-1])
+    e1 = np.stack([res.col(f"q1_{a}_m") - res.col(f"ref_{a}_m") for a in "xyz"], axis=1)
+    ref2 = _vehicle2_global_reference(res)
+    e2 = np.stack([res.col(f"q2_{a}_m") for a in "xyz"], axis=1) - ref2
+    yaw_err = [np.abs(np.angle(np.exp(1j * (res.col(f"q{i}_yaw_rad") - res.col("ref_yaw_rad"))))) for i in (1, 2)]
+    finite = bool(np.isfinite(res.data).all())
+    summary: dict[str, object] = {
+        "scenario": sim.scenario.name,
+        "epsilon": sim.gains.epsilon,
+        "ude": sim.stacks[0].ude_enabled,
+        "rotor_model": sim.vehicle.rotor.model,
+        "attitude_hz": sim.gains.attitude_hz,
+        "position_hz": sim.gains.position_hz,
+        "plant_hz": 1.0 / sim.plant.dt_s,
+        "formation_size_error_max_m": float(np.max(np.abs(L_err))),
+        "formation_size_error_final_m": float(L_err[-1]),
+        "formation_size_error_steady_m": float(np.mean(L_err[tail])),
+        "formation_size_error_rms_m": float(np.sqrt(np.mean(L_err**2))),
+        "q1_position_error_max_m": float(np.max(np.linalg.norm(e1, axis=1))),
+        "q1_position_error_final_m": float(np.linalg.norm(e1[-1])),
+        "q2_position_error_max_m": float(np.max(np.linalg.norm(e2, axis=1))),
+        "q2_position_error_final_m": float(np.linalg.norm(e2[-1])),
+        "yaw_error_max_rad": float(max(np.max(y) for y in yaw_err)),
+        "alpha_max_rad": float(np.max(np.abs(res.col("alpha_rad")))),
+        "beta_max_rad": float(np.max(np.abs(res.col("beta_rad")))),
+        "tension_min_n": float(sim.plant.min_tension_n),
+        "slack_events": int(sim.plant.slack_events),
+        "slack_time_s": float(sim.plant.slack_time_s),
+        "peer_packets_missing": int(sum(fs.peer_missing for fs in sim.stacks)),
+        "nan_rejects": int(sum(fs.nan_rejects for fs in sim.stacks)),
+        "all_finite": finite,
+        "sim_time_s": float(t[-1]),
+        "sim_wall_s": float(wall_s),
+        "real_time_factor": float(t[-1] / wall_s) if wall_s > 0 else math.inf,
+    }
+    if sim.scenario.walls:
+        summary["corridor_clearance_min_m"] = corridor_clearance(res, sim.scenario)
+    return summary
+
+
+def _vehicle2_global_reference(res: RunResult) -> np.ndarray:
+    """(30): xi_2d = xi_1d + Delta_d with the logged reference."""
+    L = res.col("L_d_m")
+    d = res.col("ref_yaw_rad")
+    return np.stack([res.col("ref_x_m") + L * np.sin(d), res.col("ref_y_m") - L * np.cos(d), res.col("ref_z_m")], axis=1)
+
+
+def _dist_point_polyline(px: np.ndarray, py: np.ndarray, pts: tuple[tuple[float, float], ...]) -> np.ndarray:
+    best = np.full(px.shape, np.inf)
+    for (x0, y0), (x1, y1) in zip(pts[:-1], pts[1:]):
+        dx, dy = x1 - x0, y1 - y0
+        s = np.clip(((px - x0) * dx + (py - y0) * dy) / (dx * dx + dy * dy), 0.0, 1.0)
+        best = np.minimum(best, np.hypot(px - (x0 + s * dx), py - (y0 + s * dy)))
+    return best
+
+
+def corridor_clearance(res: RunResult, sc: Scenario) -> float:
+    """Smallest gap [m] between a vehicle's disc (radius vehicle_radius_m) or the payload and a wall."""
+    gaps = []
+    for wall in sc.walls:
+        for i in (1, 2):
+            d = _dist_point_polyline(res.col(f"q{i}_x_m"), res.col(f"q{i}_y_m"), wall.points)
+            gaps.append(float(np.min(d)) - sc.vehicle_radius_m)
+        d = _dist_point_polyline(res.col("payload_x_m"), res.col("payload_y_m"), wall.points)
+        gaps.append(float(np.min(d)))
+    return min(gaps)
