@@ -24,9 +24,17 @@ def wrap_pi(a: float) -> float:
 
 
 @njit(cache=True)
-def formation_offset(
-    L: float, dL: float, ddL: float, yaw: float, dyaw: float, ddyaw: float, out: np.ndarray
-) -> None:
+def all_finite(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> bool:
+    """True if every element of the four arrays is finite (one compiled call per measurement)."""
+    for arr in (a, b, c, d):
+        for v in arr.flat:
+            if not math.isfinite(v):
+                return False
+    return True
+
+
+@njit(cache=True)
+def formation_offset(L: float, dL: float, ddL: float, yaw: float, dyaw: float, ddyaw: float, out: np.ndarray) -> None:
     """Offset Delta, Delta', Delta'' (rows of out[3, 4]) of (31)-(33), or (35)-(37) with yaw = psi_1.
 
     Vehicle 2 sits at vehicle 1 + [0, L sin(yaw), -L cos(yaw), 0].
@@ -86,7 +94,9 @@ def cooperative_term(
 
 
 @njit(cache=True)
-def ude_estimate(rate: np.ndarray, rate0: np.ndarray, integral: np.ndarray, t_const: np.ndarray, out: np.ndarray) -> None:
+def ude_estimate(
+    rate: np.ndarray, rate0: np.ndarray, integral: np.ndarray, t_const: np.ndarray, out: np.ndarray
+) -> None:
     """(54): f_hat = (1/T) [xi'(t) - xi'(0) - int_0^t (u_t + u_c) dt] (the xi'(0) term keeps (52) exact
     for a non-zero initial rate)."""
     for k in range(out.shape[0]):
@@ -135,7 +145,9 @@ def euler_rates(euler: np.ndarray, omega_b: np.ndarray, out: np.ndarray) -> None
 
 
 @njit(cache=True)
-def command_filter_step(state: np.ndarray, target: np.ndarray, ad: np.ndarray, bd: np.ndarray, w2: float, two_zw: float, out: np.ndarray) -> None:
+def command_filter_step(
+    state: np.ndarray, target: np.ndarray, ad: np.ndarray, bd: np.ndarray, w2: float, two_zw: float, out: np.ndarray
+) -> None:
     """Remark 3, numerical differentiation: a second-order filter x'' = w^2 (eta_d - x) - 2 z w x'.
 
     out[0, k], out[1, k], out[2, k] = filtered eta_d, its rate and acceleration for channel k; then
@@ -188,3 +200,98 @@ def mix(
             tj = t[j] + col[j]
             out[j] = math.copysign(math.sqrt(abs(tj) / rotor_thrust_max), tj)
     return True
+
+
+@njit(cache=True)
+def attitude_step(
+    filt: np.ndarray,
+    eta_d: np.ndarray,
+    filt_ad: np.ndarray,
+    filt_bd: np.ndarray,
+    filt_w2: float,
+    filt_2zw: float,
+    eta: np.ndarray,
+    eta_dot: np.ndarray,
+    kp: np.ndarray,
+    kd: np.ndarray,
+    ude_on: bool,
+    ude_rate0: np.ndarray,
+    ude_int: np.ndarray,
+    t_const: np.ndarray,
+    dt: float,
+    thrust: float,
+    u_psi: float,
+    inertia: np.ndarray,
+    alloc_inv: np.ndarray,
+    rotor_thrust_max: float,
+    ideal: bool,
+    eta_ref: np.ndarray,
+    u_t: np.ndarray,
+    f_hat: np.ndarray,
+    u: np.ndarray,
+    wrench: np.ndarray,
+    motors: np.ndarray,
+) -> bool:
+    """One attitude tick in one call: Remark 3's command filter, (43)/(45), UDE (54) for eta,
+    (40), tau = J u (26) and the mixer. Returns the mixer's verdict (False: non-finite wrench)."""
+    command_filter_step(filt, eta_d, filt_ad, filt_bd, filt_w2, filt_2zw, eta_ref)
+    tracking_term(eta_ref[2], eta_ref[0], eta_ref[1], eta, eta_dot, kp, kd, u_t)
+    if ude_on:
+        ude_estimate(eta_dot, ude_rate0, ude_int, t_const, f_hat)
+    for k in range(2):
+        ude_int[k] += u_t[k] * dt
+        u[k] = u_t[k] - f_hat[k]
+    wrench[0] = thrust
+    wrench[1] = inertia[0] * u[0]
+    wrench[2] = inertia[1] * u[1]
+    wrench[3] = inertia[2] * u_psi
+    return mix(wrench, alloc_inv, rotor_thrust_max, ideal, motors)
+
+
+@njit(cache=True)
+def ingest(
+    pos: np.ndarray,
+    vel: np.ndarray,
+    euler: np.ndarray,
+    omega_b: np.ndarray,
+    xi: np.ndarray,
+    xi_dot: np.ndarray,
+    eta: np.ndarray,
+    eta_dot: np.ndarray,
+    euler_dot: np.ndarray,
+) -> bool:
+    """Measurements -> xi, xi', eta, eta' of (28); False (nothing written) if any value is not finite."""
+    if not all_finite(pos, vel, euler, omega_b):
+        return False
+    euler_rates(euler, omega_b, euler_dot)
+    xi[0] = euler[2]
+    xi_dot[0] = euler_dot[2]
+    for k in range(3):
+        xi[1 + k] = pos[k]
+        xi_dot[1 + k] = vel[k]
+    for k in range(2):
+        eta[k] = euler[k]
+        eta_dot[k] = euler_dot[k]
+    return True
+
+
+@njit(cache=True)
+def robust_input(
+    ude_on: bool,
+    xi_dot: np.ndarray,
+    ude_rate0: np.ndarray,
+    ude_int: np.ndarray,
+    t_const: np.ndarray,
+    dt: float,
+    u_t: np.ndarray,
+    u_c: np.ndarray,
+    f_hat: np.ndarray,
+    u: np.ndarray,
+) -> None:
+    """(54) then (39): u = u_t + u_c - f_hat, and the UDE integral of u_t + u_c advances one tick."""
+    if ude_on:
+        ude_estimate(xi_dot, ude_rate0, ude_int, t_const, f_hat)
+    for k in range(4):
+        s = u_t[k] + u_c[k]
+        ude_int[k] += s * dt
+        u[k] = s - f_hat[k]

@@ -13,6 +13,8 @@ from typing import Protocol
 
 import numpy as np
 
+from flightstack.laws import all_finite
+
 
 @dataclass
 class PeerPacket:
@@ -40,12 +42,7 @@ class PeerPacket:
         """Finite numbers and a known sender: a packet that fails is never used."""
         if self.vehicle_id not in (1, 2) or not math.isfinite(self.t_s):
             return False
-        return bool(
-            np.isfinite(self.xi).all()
-            and np.isfinite(self.xi_dot).all()
-            and np.isfinite(self.u_t).all()
-            and np.isfinite(self.formation_size).all()
-        )
+        return all_finite(self.xi, self.xi_dot, self.u_t, self.formation_size)
 
 
 class PeerLink(Protocol):
@@ -64,15 +61,12 @@ class InProcessPeerBus:
     def __init__(self) -> None:
         # two slots per sender, indexed by seq parity: a reader of k-1 never races a writer of k
         self._slots = {vid: (PeerPacket(), PeerPacket()) for vid in (1, 2)}
-        self.rejected = 0
 
     def link(self, vehicle_id: int) -> InProcessPeerLink:
         return InProcessPeerLink(self, vehicle_id)
 
     def _publish(self, packet: PeerPacket) -> None:
-        if not packet.is_valid():
-            self.rejected += 1
-            return
+        # validation is the receiver's job (FlightStack), whatever the transport
         self._slots[packet.vehicle_id][packet.seq % 2].copy_from(packet)
 
     def _receive(self, sender: int, seq: int) -> PeerPacket | None:

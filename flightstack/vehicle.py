@@ -9,6 +9,7 @@ in-process harness, the SITL process and the offboard process all drive this sam
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,15 +33,6 @@ class Measurements:
     vel_ned_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
     euler_rad: np.ndarray = field(default_factory=lambda: np.zeros(3))  # phi, theta, psi (ZYX)
     omega_b_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
-
-
-def _finite(m: Measurements) -> bool:
-    return bool(
-        np.isfinite(m.pos_ned_m).all()
-        and np.isfinite(m.vel_ned_m_s).all()
-        and np.isfinite(m.euler_rad).all()
-        and np.isfinite(m.omega_b_rad_s).all()
-    )
 
 
 def _zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -158,7 +150,8 @@ class FlightStack:
     def reset(self, meas: Measurements) -> None:
         """Initialise all state from the first measurement and publish the tick -1 packet."""
         self.tick = 0
-        self._read(meas)
+        if not self._read(meas):
+            raise ValueError(f"vehicle {self.vehicle_id}: cannot start from a non-finite measurement")
         self.ude_xi_int[:] = 0.0
         self.ude_xi_rate0[:] = self.xi_dot
         self.ude_eta_int[:] = 0.0
@@ -183,12 +176,11 @@ class FlightStack:
 
         A non-finite measurement is rejected: the state stays untouched and the last commands hold.
         """
-        if not _finite(meas):
+        if not (math.isfinite(meas.t_s) and self._read(meas)):
             self.nan_rejects += 1
             log.error("vehicle %d: non-finite measurement rejected at t=%.3f s", self.vehicle_id, meas.t_s)
             self.tick += 1
             return self.motors
-        self._read(meas)
         if self.tick % self.ratio == 0:
             self._position_tick(self.tick // self.ratio, meas.t_s)
         self._attitude_tick()
@@ -196,15 +188,12 @@ class FlightStack:
         return self.motors
 
     # ------------------------------------------------------------------------------------------
-    def _read(self, meas: Measurements) -> None:
-        laws.euler_rates(meas.euler_rad, meas.omega_b_rad_s, self.euler_dot)
-        self.xi[0] = meas.euler_rad[2]
-        self.xi[1:] = meas.pos_ned_m
-        self.xi_dot[0] = self.euler_dot[2]
-        self.xi_dot[1:] = meas.vel_ned_m_s
-        self._eta[:] = meas.euler_rad[:2]
-        self._eta_dot[:] = self.euler_dot[:2]
+    def _read(self, meas: Measurements) -> bool:
         self._euler = meas.euler_rad
+        return laws.ingest(
+            meas.pos_ned_m, meas.vel_ned_m_s, meas.euler_rad, meas.omega_b_rad_s,
+            self.xi, self.xi_dot, self._eta, self._eta_dot, self.euler_dot,
+        )  # fmt: skip
 
     def _position_tick(self, k: int, t_s: float) -> None:
         peer = self.peer.receive(k - 1)
@@ -216,12 +205,10 @@ class FlightStack:
             self._leader_terms(t_s, peer)
         else:
             self._follower_terms(peer)
-        # (54) UDE and (39) the robust input
-        if self.ude_enabled:
-            laws.ude_estimate(self.xi_dot, self.ude_xi_rate0, self.ude_xi_int, self.t_xi, self.f_hat_xi)
-        np.add(self.u_t, self.u_c, out=self.u_xi)
-        self.ude_xi_int += self.u_xi * self.dt_pos_s
-        self.u_xi -= self.f_hat_xi
+        laws.robust_input(
+            self.ude_enabled, self.xi_dot, self.ude_xi_rate0, self.ude_xi_int, self.t_xi, self.dt_pos_s,
+            self.u_t, self.u_c, self.f_hat_xi, self.u_xi,
+        )  # fmt: skip
         laws.command_conversion(
             self.u_xi, self._euler, self.mass, self.g, self.thrust_min, self.thrust_max, self.max_tilt, self.conv
         )
@@ -272,8 +259,12 @@ class FlightStack:
         # keep the estimate unwrapped next to psi_1 so the innovation is the wrapped error
         self.lso[0] = psi1 - laws.wrap_pi(psi1 - self.lso[0])
         z0, z1 = self.lso[0], self.lso[1]
-        self.lso[0] = self.lso_ad[0, 0] * z0 + self.lso_ad[0, 1] * z1 + self.lso_bd[0, 0] * psi1 + self.lso_bd[0, 1] * u1_psi
-        self.lso[1] = self.lso_ad[1, 0] * z0 + self.lso_ad[1, 1] * z1 + self.lso_bd[1, 0] * psi1 + self.lso_bd[1, 1] * u1_psi
+        self.lso[0] = (
+            self.lso_ad[0, 0] * z0 + self.lso_ad[0, 1] * z1 + self.lso_bd[0, 0] * psi1 + self.lso_bd[0, 1] * u1_psi
+        )
+        self.lso[1] = (
+            self.lso_ad[1, 0] * z0 + self.lso_ad[1, 1] * z1 + self.lso_bd[1, 0] * psi1 + self.lso_bd[1, 1] * u1_psi
+        )
         self.formation_size[:] = peer.formation_size
         L = peer.formation_size
         # (35)-(37): psi_1 stands in for delta_d, the LSO for psi_1', u_1t^psi for psi_1''
@@ -288,21 +279,14 @@ class FlightStack:
 
     def _attitude_tick(self) -> None:
         """(43)/(45) with Remark 3's filtered derivatives, UDE (40), tau = J u (26), mixer."""
-        laws.command_filter_step(
-            self.cmd_filter, self.conv[1:], self.filt_ad, self.filt_bd, self.filt_w2, self.filt_2zw, self.eta_ref
-        )
-        laws.tracking_term(
-            self.eta_ref[2], self.eta_ref[0], self.eta_ref[1], self._eta, self._eta_dot, self.kp_eta, self.kd_eta, self.u_t_eta
-        )
-        if self.ude_enabled:
-            laws.ude_estimate(self._eta_dot, self.ude_eta_rate0, self.ude_eta_int, self.t_eta, self.f_hat_eta)
-        self.ude_eta_int += self.u_t_eta * self.dt_att_s
-        np.subtract(self.u_t_eta, self.f_hat_eta, out=self.u_eta)
-        self.wrench[0] = self.conv[0]
-        self.wrench[1] = self.inertia[0] * self.u_eta[0]
-        self.wrench[2] = self.inertia[1] * self.u_eta[1]
-        self.wrench[3] = self.inertia[2] * self.u_xi[0]
-        if not laws.mix(self.wrench, self.alloc_inv, self.rotor_thrust_max, self.ideal, self.motors):
+        ok = laws.attitude_step(
+            self.cmd_filter, self.conv[1:], self.filt_ad, self.filt_bd, self.filt_w2, self.filt_2zw,
+            self._eta, self._eta_dot, self.kp_eta, self.kd_eta,
+            self.ude_enabled, self.ude_eta_rate0, self.ude_eta_int, self.t_eta, self.dt_att_s,
+            self.conv[0], self.u_xi[0], self.inertia, self.alloc_inv, self.rotor_thrust_max, self.ideal,
+            self.eta_ref, self.u_t_eta, self.f_hat_eta, self.u_eta, self.wrench, self.motors,
+        )  # fmt: skip
+        if not ok:
             self.nan_rejects += 1
             log.error("vehicle %d: non-finite wrench %s, motor commands held", self.vehicle_id, self.wrench)
 

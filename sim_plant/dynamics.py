@@ -50,8 +50,9 @@ D_PAYLOAD_POS = 7  # 7..9
 D_PAYLOAD_VEL = 10  # 10..12
 D_ACC1 = 13  # 13..15: inertial acceleration of vehicle 1
 D_ACC2 = 16  # 16..18
-DIAG_SIZE = 19
-
+D_DRAG1 = 19  # 19..21: air drag on vehicle 1, NED [N]
+D_DRAG2 = 22  # 22..24
+DIAG_SIZE = 25
 
 
 @njit(cache=True)
@@ -222,6 +223,7 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
     fixed = prm[P_FIX_QUADS] > 0.5
     R = np.empty((2, 3, 3))
     Fapp = np.zeros((2, 3))  # applied inertial force without the cable [N]
+    drag = np.zeros((2, 3))
     V_ned = np.zeros((2, 3))
     thrust = np.empty(4)
     for i in range(2):
@@ -234,7 +236,8 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
         speed = math.sqrt(V_ned[i, 0] ** 2 + V_ned[i, 1] ** 2 + V_ned[i, 2] ** 2)
         for k in range(3):
             # thrust along -z_B, gravity, air drag (3)
-            Fapp[i, k] = -F * R[i, k, 2] - 0.5 * kdrag * speed * V_ned[i, k]
+            drag[i, k] = -0.5 * kdrag * speed * V_ned[i, k]
+            Fapp[i, k] = -F * R[i, k, 2] + drag[i, k]
         Fapp[i, 2] += mq * g
 
     acc = np.zeros((2, 3))
@@ -349,6 +352,8 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
         diag[D_PAYLOAD_VEL + k] = pk[3 + k]
         diag[D_ACC1 + k] = acc[0, k]
         diag[D_ACC2 + k] = acc[1, k]
+        diag[D_DRAG1 + k] = drag[0, k]
+        diag[D_DRAG2 + k] = drag[1, k]
 
 
 @njit(cache=True)
@@ -387,3 +392,54 @@ def rk4_steps(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dt: float, n: i
     if diag[D_TENSION] < min_tp:
         min_tp = diag[D_TENSION]
     return min_tp
+
+
+@njit(cache=True)
+def read_vehicle(
+    y: np.ndarray, i: int, pos: np.ndarray, vel_ned: np.ndarray, euler: np.ndarray, omega: np.ndarray
+) -> None:
+    """Copy vehicle i's position, NED velocity (R V^B), Euler angles and body rates out of y."""
+    o = QUAD_STRIDE * i
+    R = np.empty((3, 3))
+    rot_body_to_ned(y[o + EUL], y[o + EUL + 1], y[o + EUL + 2], R)
+    for k in range(3):
+        pos[k] = y[o + POS + k]
+        euler[k] = y[o + EUL + k]
+        omega[k] = y[o + OMEGA_B + k]
+        vel_ned[k] = R[k, 0] * y[o + VEL_B] + R[k, 1] * y[o + VEL_B + 1] + R[k, 2] * y[o + VEL_B + 2]
+
+
+@njit(cache=True)
+def commands_to_speeds(commands: np.ndarray, w_cmd: np.ndarray, i: int, w_max: float, ideal: bool) -> None:
+    """Rotor speed commands w = w_max * c of vehicle i; c clipped to [0, 1] unless ideal, NaN -> 0."""
+    for j in range(4):
+        c = commands[j]
+        if not math.isfinite(c):
+            c = 0.0
+        if not ideal:
+            c = min(max(c, 0.0), 1.0)
+        w_cmd[4 * i + j] = w_max * c
+
+
+TRUTH_SIZE = 33
+
+
+@njit(cache=True)
+def truth_row(y: np.ndarray, diag: np.ndarray, mq: float, out: np.ndarray) -> None:
+    """Ground truth for logging: pos1, pos2, euler1, euler2, vel1, vel2 (NED), alpha, beta, T_p,
+    payload position, L, and each vehicle's true translational disturbance (cable + drag)/m_q."""
+    scratch = np.empty((3, 3))
+    read_vehicle(y, 0, out[0:3], out[12:15], out[6:9], scratch[0])
+    read_vehicle(y, 1, out[3:6], out[15:18], out[9:12], scratch[1])
+    out[18] = y[PAYLOAD]
+    out[19] = y[PAYLOAD + 1]
+    out[20] = diag[D_TENSION]
+    for k in range(3):
+        out[21 + k] = diag[D_PAYLOAD_POS + k]
+        out[27 + k] = (diag[D_CABLE1 + k] + diag[D_DRAG1 + k]) / mq
+        out[30 + k] = (diag[D_CABLE2 + k] + diag[D_DRAG2 + k]) / mq
+    out[24] = math.sqrt(
+        (y[0] - y[QUAD_STRIDE]) ** 2 + (y[1] - y[QUAD_STRIDE + 1]) ** 2 + (y[2] - y[QUAD_STRIDE + 2]) ** 2
+    )
+    out[25] = 0.0
+    out[26] = 0.0

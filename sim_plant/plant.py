@@ -55,6 +55,8 @@ class Plant:
         self.y = np.zeros(dyn.STATE_SIZE)
         self.diag = np.zeros(dyn.DIAG_SIZE)
         self.w_cmd = np.zeros(8)
+        self._w_max = vehicle.rotor.max_speed_rad_s
+        self._ideal = vehicle.rotor.ideal
         self.t_s = 0.0
         self.steps = 0
         self.slack_events = 0
@@ -63,26 +65,21 @@ class Plant:
         self.min_tension_n = math.inf
         self.y[0:3] = pos1_ned_m
         self.y[dyn.QUAD_STRIDE : dyn.QUAD_STRIDE + 3] = pos2_ned_m
-        hover_w = math.sqrt((vehicle.mass_kg + 0.5 * vehicle.payload_mass_kg) * vehicle.gravity_m_s2 / (4 * vehicle.rotor.thrust_coeff))
+        hover_w = math.sqrt(
+            (vehicle.mass_kg + 0.5 * vehicle.payload_mass_kg) * vehicle.gravity_m_s2 / (4 * vehicle.rotor.thrust_coeff)
+        )
         for i in range(2):
             o = dyn.QUAD_STRIDE * i + dyn.ROTOR
             self.y[o : o + 4] = hover_w
             self.w_cmd[4 * i : 4 * i + 4] = hover_w
+        self._scratch = np.zeros((3, 3))
         self.hover_command = hover_w / vehicle.rotor.max_speed_rad_s
         self._refresh()
 
     # -- inputs ---------------------------------------------------------------------------------
     def set_motor_commands(self, vehicle_index: int, commands: np.ndarray) -> None:
         """Normalized commands [0, 1] of vehicle 0 or 1; non-finite values are replaced by 0."""
-        w_max = self.vehicle.rotor.max_speed_rad_s
-        ideal = self.vehicle.rotor.ideal
-        for j in range(4):
-            c = float(commands[j])
-            if not math.isfinite(c):
-                c = 0.0
-            if not ideal:
-                c = min(max(c, 0.0), 1.0)
-            self.w_cmd[4 * vehicle_index + j] = w_max * c
+        dyn.commands_to_speeds(commands, self.w_cmd, vehicle_index, self._w_max, self._ideal)
 
     def release_payload(self) -> None:
         """Open the release hook: the payload drops and the cables go limp."""
@@ -131,13 +128,17 @@ class Plant:
         o = dyn.QUAD_STRIDE * i + dyn.OMEGA_B
         return self.y[o : o + 3]
 
+    def read_vehicle(self, i: int, pos: np.ndarray, vel_ned: np.ndarray, euler: np.ndarray, omega: np.ndarray) -> None:
+        """Vehicle i's true position, NED velocity, Euler angles and body rates into the given arrays."""
+        dyn.read_vehicle(self.y, i, pos, vel_ned, euler, omega)
+
     def vel_ned(self, i: int, out: np.ndarray) -> np.ndarray:
-        R = np.empty((3, 3))
-        e = self.euler(i)
-        dyn.rot_body_to_ned(e[0], e[1], e[2], R)
-        o = dyn.QUAD_STRIDE * i + dyn.VEL_B
-        np.dot(R, self.y[o : o + 3], out=out)
+        dyn.read_vehicle(self.y, i, self._scratch[0], out, self._scratch[1], self._scratch[2])
         return out
+
+    def truth_row(self, out: np.ndarray) -> None:
+        """Fill ``out`` (dynamics.TRUTH_SIZE) with the logged ground truth (see dynamics.truth_row)."""
+        dyn.truth_row(self.y, self.diag, self.vehicle.mass_kg, out)
 
     @property
     def alpha(self) -> float:

@@ -109,12 +109,12 @@ def _check_consistency(sc: Scenario, path: Path) -> None:
     """The reference must start at vehicle 1 and the vehicles in the formation of (31)."""
     r = sc.reference
     start = (r.x_m, r.y_m, r.z_m)
-    if max(abs(a - b) for a, b in zip(start, sc.pos1_ned_m)) > 1e-6:
+    if max(abs(a - b) for a, b in zip(start, sc.pos1_ned_m, strict=True)) > 1e-6:
         raise ConfigError(path, "initial.vehicle1_pos_ned_m", f"must equal the reference start {start}")
     want = (
         sc.pos1_ned_m[0] + r.formation_size_m * math.sin(r.yaw_rad),
         sc.pos1_ned_m[1] - r.formation_size_m * math.cos(r.yaw_rad),
         sc.pos1_ned_m[2],
     )
-    if max(abs(a - b) for a, b in zip(want, sc.pos2_ned_m)) > 1e-6:
+    if max(abs(a - b) for a, b in zip(want, sc.pos2_ned_m, strict=True)) > 1e-6:
         raise ConfigError(path, "initial.vehicle2_pos_ned_m", f"must be vehicle 1 + Delta_d(0) = {want}")

@@ -15,8 +15,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flightstack.peer import InProcessPeerBus
-from flightstack.trajectory import CH_L, CH_X, CH_Y, CH_YAW, CH_Z, Trajectory
+from flightstack.trajectory import CH_L, CH_X, CH_YAW, CH_Z, Trajectory
 from flightstack.vehicle import FlightStack, Measurements
+from sim_plant.dynamics import TRUTH_SIZE
 from sim_plant.plant import Plant
 from ycable.config import ETA_CHANNELS, XI_CHANNELS, Gains, VehicleParams
 from ycable.scenario import Scenario
@@ -77,7 +78,11 @@ class Simulation:
         self.vehicle = vehicle
         if rate_scale != 1.0:  # the discretisation check: every rate times rate_scale
             gains = Gains(
-                **{**gains.__dict__, "attitude_hz": gains.attitude_hz * rate_scale, "position_hz": gains.position_hz * rate_scale}
+                **{
+                    **gains.__dict__,
+                    "attitude_hz": gains.attitude_hz * rate_scale,
+                    "position_hz": gains.position_hz * rate_scale,
+                }
             )
         self.gains = gains
         plant_hz = scenario.plant_rate_hz * rate_scale
@@ -92,15 +97,13 @@ class Simulation:
             FlightStack(2, vehicle, gains, self.bus.link(2), None, ude_enabled),
         ]
         self.meas = [Measurements(), Measurements()]
+        self._truth = np.zeros(TRUTH_SIZE)
 
     def measure(self, i: int) -> Measurements:
         """Perfect state measurement of vehicle i (index 0/1), like a mocap/odometry feed."""
         m = self.meas[i]
         m.t_s = self.plant.t_s
-        m.pos_ned_m[:] = self.plant.pos_ned(i)
-        self.plant.vel_ned(i, m.vel_ned_m_s)
-        m.euler_rad[:] = self.plant.euler(i)
-        m.omega_b_rad_s[:] = self.plant.omega_b(i)
+        self.plant.read_vehicle(i, m.pos_ned_m, m.vel_ned_m_s, m.euler_rad, m.omega_b_rad_s)
         return m
 
     def run(self, progress: Callable[[float], None] | None = None) -> RunResult:
@@ -133,35 +136,24 @@ class Simulation:
     def _log(self, r: np.ndarray) -> None:
         p = self.plant
         ref = self.ref_log.sample(p.t_s)
-        vel = np.empty(3)
-        k = 0
-
-        def put(*vals: float) -> None:
-            nonlocal k
-            for v in vals:
-                r[k] = v
-                k += 1
-
-        put(p.t_s)
-        put(*p.pos_ned(0))
-        put(*p.pos_ned(1))
-        put(*p.euler(0))
-        put(*p.euler(1))
-        put(*p.vel_ned(0, vel))
-        put(*p.vel_ned(1, vel))
-        put(p.alpha, p.beta, p.tension_n, 1.0 if p.slack else 0.0)
-        put(*p.payload_pos_ned)
-        put(p.formation_size_m, ref[CH_L, 0])
-        put(ref[CH_X, 0], ref[CH_Y, 0], ref[CH_Z, 0], ref[CH_YAW, 0])
-        put(self.stacks[0].conv[0], self.stacks[1].conv[0])
+        tr = self._truth
+        p.truth_row(tr)
+        r[0] = p.t_s
+        r[1:19] = tr[0:18]  # positions, Euler angles, NED velocities
+        r[19:22] = tr[18:21]  # alpha, beta, T_p
+        r[22] = 1.0 if p.slack else 0.0
+        r[23:27] = tr[21:25]  # payload position, L
+        r[27] = ref[CH_L, 0]
+        r[28:31] = ref[CH_X : CH_Z + 1, 0]
+        r[31] = ref[CH_YAW, 0]
+        r[32] = self.stacks[0].conv[0]
+        r[33] = self.stacks[1].conv[0]
+        k = len(BASE_COLUMNS)
         for fs in self.stacks:
-            put(*fs.f_hat_xi, *fs.f_hat_eta)
-        m = self.vehicle.mass_kg
-        kd = self.vehicle.drag_coeff_kg_m
-        for i in range(2):
-            v = p.vel_ned(i, vel)
-            drag = -0.5 * kd * float(np.linalg.norm(v)) * v
-            put(*((p.cable_force_ned(i) + drag) / m))
+            r[k : k + 4] = fs.f_hat_xi
+            r[k + 4 : k + 6] = fs.f_hat_eta
+            k += 6
+        r[k : k + 6] = tr[27:33]
 
 
 def summarize(res: RunResult, sim: Simulation, wall_s: float) -> dict[str, object]:
@@ -212,12 +204,14 @@ def _vehicle2_global_reference(res: RunResult) -> np.ndarray:
     """(30): xi_2d = xi_1d + Delta_d with the logged reference."""
     L = res.col("L_d_m")
     d = res.col("ref_yaw_rad")
-    return np.stack([res.col("ref_x_m") + L * np.sin(d), res.col("ref_y_m") - L * np.cos(d), res.col("ref_z_m")], axis=1)
+    return np.stack(
+        [res.col("ref_x_m") + L * np.sin(d), res.col("ref_y_m") - L * np.cos(d), res.col("ref_z_m")], axis=1
+    )
 
 
 def _dist_point_polyline(px: np.ndarray, py: np.ndarray, pts: tuple[tuple[float, float], ...]) -> np.ndarray:
     best = np.full(px.shape, np.inf)
-    for (x0, y0), (x1, y1) in zip(pts[:-1], pts[1:]):
+    for (x0, y0), (x1, y1) in zip(pts[:-1], pts[1:], strict=False):
         dx, dy = x1 - x0, y1 - y0
         s = np.clip(((px - x0) * dx + (py - y0) * dy) / (dx * dx + dy * dy), 0.0, 1.0)
         best = np.minimum(best, np.hypot(px - (x0 + s * dx), py - (y0 + s * dy)))
