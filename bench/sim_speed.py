@@ -31,9 +31,8 @@ def main() -> None:
         res = Simulation(scenario, vehicle, gains).run()
         s = res.summary
         factors.append(s["sim_time_s"] / s["sim_wall_s"])
-        print(
-            f"run {i + 1}: {s['sim_time_s']:.1f} s simulated in {s['sim_wall_s']:.3f} s wall -> {factors[-1]:.1f}x real time"
-        )
+        sim_s, wall_s = s["sim_time_s"], s["sim_wall_s"]
+        print(f"run {i + 1}: {sim_s:.1f} s simulated in {wall_s:.3f} s wall -> {factors[-1]:.1f}x real time")
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(
         f"median: {statistics.median(factors):.1f}x real time ({args.scenario}, attitude {gains.attitude_hz:g} Hz, "

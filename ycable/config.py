@@ -115,8 +115,10 @@ class _Table:
             raise self.error(name, "must be a list of at least two [x, y] points")
         pts = []
         for v in value:
-            if not (isinstance(v, list) and len(v) == 2 and all(isinstance(c, (int, float)) for c in v)):
-                raise self.error(name, f"each point must be [x, y], got {v!r}")
+            ok = isinstance(v, list) and len(v) == 2
+            ok = ok and all(not isinstance(c, bool) and isinstance(c, (int, float)) and math.isfinite(c) for c in v)
+            if not ok:
+                raise self.error(name, f"each point must be [x, y] with finite numbers, got {v!r}")
             pts.append((float(v[0]), float(v[1])))
         return tuple(pts)
 
@@ -150,6 +152,8 @@ def _read_toml(path: Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(path, "-", "file not found") from None
+    except OSError as exc:
+        raise ConfigError(path, "-", f"cannot read: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, "-", f"invalid TOML: {exc}") from None
 

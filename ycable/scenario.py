@@ -41,7 +41,7 @@ class Scenario:
 def resolve_scenario_path(name_or_path: str) -> Path:
     """``scenario1`` names a file in configs/scenarios; anything else is a path."""
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
+    if p.suffix == ".toml" or p.is_file():
         return p
     candidate = SCENARIO_DIR / f"{name_or_path}.toml"
     if not candidate.exists():

@@ -168,7 +168,7 @@ def summarize(res: RunResult, sim: Simulation, wall_s: float) -> dict[str, objec
     finite = bool(np.isfinite(res.data).all())
     summary: dict[str, object] = {
         "scenario": sim.scenario.name,
-        "epsilon": sim.gains.epsilon,
+        "epsilon": sim.gains.epsilon if sim.stacks[0].ude_enabled else None,
         "ude": sim.stacks[0].ude_enabled,
         "rotor_model": sim.vehicle.rotor.model,
         "attitude_hz": sim.gains.attitude_hz,
