@@ -130,9 +130,10 @@ class FlightStack:
         self.kd_eta = np.array([ch[c].kd for c in ETA_CHANNELS])
         new_t_xi = np.array([gains.ude_time_constant(c) for c in XI_CHANNELS])
         new_t_eta = np.array([gains.ude_time_constant(c) for c in ETA_CHANNELS])
-        if hasattr(self, "t_xi"):  # bumpless: keep f_hat = (rate - rate0 - int) / T across the change
-            self.ude_xi_int[:] = self.xi_dot - self.ude_xi_rate0 - new_t_xi * self.f_hat_xi
-            self.ude_eta_int[:] = self._eta_dot - self.ude_eta_rate0 - new_t_eta * self.f_hat_eta
+        if hasattr(self, "t_xi"):
+            # bumpless: shift the integrals so that T f_hat = rate - rate0 - int continues from T_new f_hat
+            self.ude_xi_int += (self.t_xi - new_t_xi) * self.f_hat_xi
+            self.ude_eta_int += (self.t_eta - new_t_eta) * self.f_hat_eta
         self.t_xi = new_t_xi
         self.t_eta = new_t_eta
         self.thrust_min = gains.min_thrust_ratio * self.vehicle.max_thrust_n

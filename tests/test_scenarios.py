@@ -88,7 +88,9 @@ def test_scenario2_yaw_synchronises_with_delta_d_and_the_turn_radius_is_held() -
     for i in (1, 2):
         err = np.angle(np.exp(1j * (window(res, f"q{i}_yaw_rad", 30.0) - window(res, "ref_yaw_rad", 30.0))))
         assert np.max(np.abs(err)) < 2e-3
-    radius = np.hypot(window(res, "q1_x_m", 36.0) - TURN_CENTRE_NED[0], window(res, "q1_y_m", 36.0) - TURN_CENTRE_NED[1])
+    radius = np.hypot(
+        window(res, "q1_x_m", 36.0) - TURN_CENTRE_NED[0], window(res, "q1_y_m", 36.0) - TURN_CENTRE_NED[1]
+    )
     assert np.max(np.abs(radius - TURN_RADIUS_M)) < 5e-3
     assert res.col("ref_yaw_rad")[-1] > 2 * math.pi  # a full turn was flown
 

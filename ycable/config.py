@@ -202,8 +202,8 @@ class VehicleParams:
         return 4.0 * self.rotor.max_rotor_thrust_n
 
 
-def load_vehicle(path: Path | None = None) -> VehicleParams:
-    path = path or CONFIG_DIR / "vehicle.toml"
+def load_vehicle(path: str | Path | None = None) -> VehicleParams:
+    path = Path(path) if path else CONFIG_DIR / "vehicle.toml"
     root = _Table(_read_toml(path), path)
     q = root.table("quadrotor")
     p = root.table("payload")
@@ -299,8 +299,8 @@ def check_stability_condition(gains: Gains, file: str | Path = "<gains>") -> Non
                 raise ConfigError(file, f"{key}.beta", f"beta_1 + beta_2 must be > 0, got {2 * ch.beta:g}")
 
 
-def load_gains(path: Path | None = None) -> Gains:
-    path = path or CONFIG_DIR / "gains.toml"
+def load_gains(path: str | Path | None = None) -> Gains:
+    path = Path(path) if path else CONFIG_DIR / "gains.toml"
     root = _Table(_read_toml(path), path)
     ch_root = root.table("channel")
     channels: dict[str, ChannelGains] = {}

@@ -74,7 +74,7 @@ def load_scenario(name_or_path: str) -> Scenario:
         z_m=ref.number("z_m"),
         yaw_rad=ref.number("yaw_rad"),
         formation_size_m=ref.number("formation_size_m", gt=0),
-        orbit_radius_m=ref.number("orbit_radius_m", 0.0, ge=0),
+        orbit_radius_m=ref.number("orbit_radius_m", 0.0),  # < 0: a left-hand turn
         segments=tuple(segments),
     )
     walls: list[Wall] = []
