@@ -54,6 +54,9 @@ D_DRAG1 = 19  # 19..21: air drag on vehicle 1, NED [N]
 D_DRAG2 = 22  # 22..24
 DIAG_SIZE = 25
 
+# --- rk4_steps status -----------------------------------------------------------------------------
+STATUS_OK, STATUS_NON_FINITE, STATUS_CABLE_LIMIT = 0, 1, 2
+
 
 @njit(cache=True)
 def rot_body_to_ned(phi: float, theta: float, psi: float, R: np.ndarray) -> None:
@@ -357,10 +360,14 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
 
 
 @njit(cache=True)
-def rk4_steps(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dt: float, n: int, diag: np.ndarray) -> float:
-    """Advance y in place by n fixed RK4 steps of dt with rotor commands held; return min T_p seen.
+def rk4_steps(
+    y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dt: float, n: int, diag: np.ndarray
+) -> tuple[float, int]:
+    """Advance y in place by n fixed RK4 steps of dt with rotor commands held.
 
-    ``diag`` holds the diagnostics of the final state on return.
+    Returns (min T_p seen, status): status STATUS_OK, or STATUS_NON_FINITE / STATUS_CABLE_LIMIT when a
+    step would leave the model's domain (the vehicles at 2 l_q apart make the knot geometry singular);
+    then y is left at the last good step. ``diag`` holds the diagnostics of the final state.
     """
     k1 = np.empty(STATE_SIZE)
     k2 = np.empty(STATE_SIZE)
@@ -373,6 +380,8 @@ def rk4_steps(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dt: float, n: i
         for i in range(2):
             for j in range(4):
                 y[QUAD_STRIDE * i + ROTOR + j] = w_cmd[4 * i + j]
+    status = STATUS_OK
+    limit = (2.0 * prm[P_LQ] * (1.0 - 1e-6)) ** 2
     for _ in range(n):
         derivative(y, w_cmd, prm, k1, d)
         if d[D_TENSION] < min_tp:
@@ -387,11 +396,22 @@ def rk4_steps(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dt: float, n: i
             tmp[m] = y[m] + dt * k3[m]
         derivative(tmp, w_cmd, prm, k4, d)
         for m in range(STATE_SIZE):
-            y[m] += dt / 6.0 * (k1[m] + 2.0 * k2[m] + 2.0 * k3[m] + k4[m])
+            tmp[m] = y[m] + dt / 6.0 * (k1[m] + 2.0 * k2[m] + 2.0 * k3[m] + k4[m])
+        for m in range(STATE_SIZE):
+            if not math.isfinite(tmp[m]):
+                status = STATUS_NON_FINITE
+        dist2 = 0.0
+        for k in range(3):
+            dist2 += (tmp[k] - tmp[QUAD_STRIDE + k]) ** 2
+        if status == STATUS_OK and dist2 >= limit and prm[P_RELEASED] < 0.5:
+            status = STATUS_CABLE_LIMIT
+        if status != STATUS_OK:
+            break
+        y[:] = tmp
     derivative(y, w_cmd, prm, k1, diag)
     if diag[D_TENSION] < min_tp:
         min_tp = diag[D_TENSION]
-    return min_tp
+    return min_tp, status
 
 
 @njit(cache=True)

@@ -15,6 +15,21 @@ from sim_plant import dynamics as dyn
 from ycable.config import VehicleParams
 
 
+FAULT_REASONS = {
+    dyn.STATUS_NON_FINITE: "the state became non-finite",
+    dyn.STATUS_CABLE_LIMIT: "the vehicles reached 2 l_q apart: the Y-cable geometry is singular there",
+}
+
+
+class PlantFault(RuntimeError):
+    """The physics left the model's domain; the run cannot continue meaningfully."""
+
+    def __init__(self, reason: str, t_s: float) -> None:
+        self.reason = reason
+        self.t_s = t_s
+        super().__init__(f"plant fault at t = {t_s:.3f} s: {reason}")
+
+
 def param_vector(vp: VehicleParams, fix_quads: bool = False) -> np.ndarray:
     """Pack the typed parameters into the flat vector the compiled kernels read."""
     prm = np.zeros(dyn.PARAM_SIZE)
@@ -91,8 +106,14 @@ class Plant:
         return self.prm[dyn.P_RELEASED] > 0.5
 
     def step(self, n: int = 1) -> None:
-        """Advance n physics steps with the commands held (zero-order hold)."""
-        min_tp = dyn.rk4_steps(self.y, self.w_cmd, self.prm, self.dt_s, n, self.diag)
+        """Advance n physics steps with the commands held (zero-order hold).
+
+        Raises PlantFault (state kept at the last good step) if the model's domain is left.
+        """
+        min_tp, status = dyn.rk4_steps(self.y, self.w_cmd, self.prm, self.dt_s, n, self.diag)
+        if status != dyn.STATUS_OK:
+            self.t_s = self.steps * self.dt_s
+            raise PlantFault(FAULT_REASONS[status], self.t_s)
         self.steps += n
         self.t_s = self.steps * self.dt_s
         if not self.released:

@@ -688,7 +688,9 @@ def test_free_system_without_gravity_conserves_momentum_energy_and_angular_momen
     worst = np.zeros(3)
     Ls = []
     for _ in range(300):  # 3 s
-        min_tp = min(min_tp, dyn.rk4_steps(y, w, prm, 1e-3, 10, diag))
+        tp, status = dyn.rk4_steps(y, w, prm, 1e-3, 10, diag)
+        assert status == dyn.STATUS_OK
+        min_tp = min(min_tp, tp)
         mom, ke, ang, _ = system_totals(y, diag, 0.0)
         worst = np.maximum(
             worst,
@@ -734,7 +736,8 @@ def test_work_energy_theorem_with_gravity_and_constant_thrust():
     dyn.rk4_steps(y, w, prm, 1e-3, 0, diag)
     y0 = y.copy()
     _, ke0, _, pe0 = system_totals(y, diag, G)
-    min_tp = dyn.rk4_steps(y, w, prm, 1e-3, 3000, diag)  # 3 s
+    min_tp, status = dyn.rk4_steps(y, w, prm, 1e-3, 3000, diag)  # 3 s
+    assert status == dyn.STATUS_OK
     _, ke1, _, pe1 = system_totals(y, diag, G)
     # constant thrust vectors (attitude does not change: no torque, no body rates) => work = F . displacement
     np.testing.assert_allclose(y[dyn.EUL : dyn.EUL + 3], y0[dyn.EUL : dyn.EUL + 3], atol=1e-14)
@@ -826,3 +829,17 @@ def test_rk4_converges_at_fourth_order_on_the_coupled_system():
     e2 = np.max(np.abs(run(h / 2) - ref))
     assert e2 > 1e-11  # well above round-off
     assert 12.0 < e1 / e2 < 20.0, f"error ratio {e1 / e2:.2f} (errors {e1:.3e}, {e2:.3e})"
+
+
+def test_vehicles_pulled_to_the_cable_limit_raise_a_fault_not_nan() -> None:
+    """At L -> 2 l_q the knot geometry is singular: the plant stops with PlantFault, its state finite."""
+    from sim_plant.plant import PlantFault
+
+    p = Plant(load_vehicle(), (0.0, 0.6, -5.0), (0.0, -0.6, -5.0))
+    p.y[3:6] = (0.0, 0.5, 0.0)
+    p.y[19:22] = (0.0, -0.5, 0.0)
+    with pytest.raises(PlantFault, match="2 l_q"):
+        for _ in range(2000):
+            p.step(1)
+    assert np.isfinite(p.y).all()
+    assert np.linalg.norm(p.pos_ned(0) - p.pos_ned(1)) < 2 * load_vehicle().upper_cable_m

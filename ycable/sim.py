@@ -18,7 +18,7 @@ from flightstack.peer import InProcessPeerBus
 from flightstack.trajectory import CH_L, CH_X, CH_YAW, CH_Z, Trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from sim_plant.dynamics import TRUTH_SIZE
-from sim_plant.plant import Plant
+from sim_plant.plant import Plant, PlantFault
 from ycable.config import ETA_CHANNELS, XI_CHANNELS, Gains, VehicleParams
 from ycable.scenario import Scenario
 
@@ -91,13 +91,11 @@ class Simulation:
         self.plant = Plant(vehicle, scenario.pos1_ned_m, scenario.pos2_ned_m, plant_hz)
         self.bus = InProcessPeerBus()
         self.trajectory = Trajectory(scenario.reference)
-        self.ref_log = Trajectory(scenario.reference)  # the harness's own copy, for logging only
         self.stacks = [
             FlightStack(1, vehicle, gains, self.bus.link(1), self.trajectory, ude_enabled),
             FlightStack(2, vehicle, gains, self.bus.link(2), None, ude_enabled),
         ]
         self.meas = [Measurements(), Measurements()]
-        self._truth = np.zeros(TRUTH_SIZE)
 
     def measure(self, i: int) -> Measurements:
         """Perfect state measurement of vehicle i (index 0/1), like a mocap/odometry feed."""
@@ -110,10 +108,12 @@ class Simulation:
         sc = self.scenario
         n_ticks = int(round(sc.duration_s * self.gains.attitude_hz))
         n_log = n_ticks // self.log_every + 1
-        data = np.full((n_log, len(COLUMNS)), np.nan)
+        plant_rows = np.full((n_log, PLANT_ROW), np.nan)
+        stack_rows = [np.full((n_log, STACK_ROW), np.nan) for _ in self.stacks]
         for i, fs in enumerate(self.stacks):
             fs.reset(self.measure(i))
         row = 0
+        fault: str | None = None
         wall0 = time.perf_counter()
         progress_every = max(1, n_ticks // 100)
         for tick in range(n_ticks + 1):
@@ -121,42 +121,105 @@ class Simulation:
                 motors = fs.step(self.measure(i))
                 self.plant.set_motor_commands(i, motors)
             if tick % self.log_every == 0 and row < n_log:
-                self._log(data[row])
+                plant_row(self.plant, plant_rows[row])
+                for fs, rows in zip(self.stacks, stack_rows, strict=True):
+                    stack_row(fs, rows[row])
                 row += 1
             if tick == n_ticks:
                 break
-            self.plant.step(self.substeps)
+            try:
+                self.plant.step(self.substeps)
+            except PlantFault as exc:
+                fault = str(exc)
+                break
             if progress is not None and tick % progress_every == 0:
                 progress(tick / n_ticks)
         wall = time.perf_counter() - wall0
-        result = RunResult(list(COLUMNS), data[:row])
-        result.summary = summarize(result, self, wall)
-        return result
-
-    def _log(self, r: np.ndarray) -> None:
         p = self.plant
-        ref = self.ref_log.sample(p.t_s)
-        tr = self._truth
-        p.truth_row(tr)
-        r[0] = p.t_s
-        r[1:19] = tr[0:18]  # positions, Euler angles, NED velocities
-        r[19:22] = tr[18:21]  # alpha, beta, T_p
-        r[22] = 1.0 if p.slack else 0.0
-        r[23:27] = tr[21:25]  # payload position, L
-        r[27] = ref[CH_L, 0]
-        r[28:31] = ref[CH_X : CH_Z + 1, 0]
-        r[31] = ref[CH_YAW, 0]
-        r[32] = self.stacks[0].conv[0]
-        r[33] = self.stacks[1].conv[0]
-        k = len(BASE_COLUMNS)
-        for fs in self.stacks:
-            r[k : k + 4] = fs.f_hat_xi
-            r[k + 4 : k + 6] = fs.f_hat_eta
-            k += 6
-        r[k : k + 6] = tr[27:33]
+        info = RunInfo(
+            scenario=sc,
+            vehicle=self.vehicle,
+            gains=self.gains,
+            ude_enabled=self.stacks[0].ude_enabled,
+            plant_hz=1.0 / p.dt_s,
+            tension_min_n=p.min_tension_n,
+            slack_events=p.slack_events,
+            slack_time_s=p.slack_time_s,
+            peer_packets_missing=sum(fs.peer_missing for fs in self.stacks),
+            nan_rejects=sum(fs.nan_rejects for fs in self.stacks),
+            wall_s=wall,
+            extra={"plant_fault": fault},
+        )
+        return build_result(plant_rows[:row], [r[:row] for r in stack_rows], info)
 
 
-def summarize(res: RunResult, sim: Simulation, wall_s: float) -> dict[str, object]:
+# --- log rows: the same for the in-process and the SITL harness -----------------------------------
+PLANT_ROW = 2 + TRUTH_SIZE  # t_s, ground truth (sim_plant.dynamics.truth_row), slack flag
+STACK_ROW = 7  # collective thrust command, f_hat of psi, x, y, z, phi, theta
+
+
+def plant_row(plant: Plant, out: np.ndarray) -> None:
+    """One plant log row: time, ground truth, slack flag."""
+    out[0] = plant.t_s
+    plant.truth_row(out[1 : 1 + TRUTH_SIZE])
+    out[1 + TRUTH_SIZE] = 1.0 if plant.slack else 0.0
+
+
+def stack_row(fs: FlightStack, out: np.ndarray) -> None:
+    """One flight-stack log row: thrust command and the six UDE estimates."""
+    out[0] = fs.conv[0]
+    out[1:5] = fs.f_hat_xi
+    out[5:7] = fs.f_hat_eta
+
+
+@dataclass
+class RunInfo:
+    """What a harness knows about a run besides its log rows."""
+
+    scenario: Scenario
+    vehicle: VehicleParams
+    gains: Gains
+    ude_enabled: bool
+    plant_hz: float
+    tension_min_n: float
+    slack_events: int
+    slack_time_s: float
+    peer_packets_missing: int
+    nan_rejects: int
+    wall_s: float
+    extra: dict[str, object] = field(default_factory=dict)
+
+
+def build_result(plant_rows: np.ndarray, stack_rows: list[np.ndarray], info: RunInfo) -> RunResult:
+    """Assemble the COLUMNS table from plant and flight-stack rows plus the (deterministic) reference."""
+    n = plant_rows.shape[0]
+    data = np.empty((n, len(COLUMNS)))
+    t = plant_rows[:, 0]
+    tr = plant_rows[:, 1 : 1 + TRUTH_SIZE]
+    data[:, 0] = t
+    data[:, 1:19] = tr[:, 0:18]  # positions, Euler angles, NED velocities
+    data[:, 19:22] = tr[:, 18:21]  # alpha, beta, T_p
+    data[:, 22] = plant_rows[:, 1 + TRUTH_SIZE]
+    data[:, 23:27] = tr[:, 21:25]  # payload position, L
+    traj = Trajectory(info.scenario.reference)
+    for r in range(n):
+        ref = traj.sample(float(t[r]))
+        data[r, 27] = ref[CH_L, 0]
+        data[r, 28:31] = ref[CH_X : CH_Z + 1, 0]
+        data[r, 31] = ref[CH_YAW, 0]
+    data[:, 32] = stack_rows[0][:, 0]
+    data[:, 33] = stack_rows[1][:, 0]
+    k = len(BASE_COLUMNS)
+    for rows in stack_rows:
+        data[:, k : k + 6] = rows[:, 1:7]
+        k += 6
+    data[:, k : k + 6] = tr[:, 27:33]
+    result = RunResult(list(COLUMNS), data)
+    result.summary = summarize(result, info)
+    return result
+
+
+def summarize(res: RunResult, info: RunInfo) -> dict[str, object]:
     """The run's figures: formation-size error, tracking errors, swing, slack, timing."""
     t = res.col("t_s")
     L_err = res.col("L_m") - res.col("L_d_m")
@@ -167,13 +230,13 @@ def summarize(res: RunResult, sim: Simulation, wall_s: float) -> dict[str, objec
     yaw_err = [np.abs(np.angle(np.exp(1j * (res.col(f"q{i}_yaw_rad") - res.col("ref_yaw_rad"))))) for i in (1, 2)]
     finite = bool(np.isfinite(res.data).all())
     summary: dict[str, object] = {
-        "scenario": sim.scenario.name,
-        "epsilon": sim.gains.epsilon if sim.stacks[0].ude_enabled else None,
-        "ude": sim.stacks[0].ude_enabled,
-        "rotor_model": sim.vehicle.rotor.model,
-        "attitude_hz": sim.gains.attitude_hz,
-        "position_hz": sim.gains.position_hz,
-        "plant_hz": 1.0 / sim.plant.dt_s,
+        "scenario": info.scenario.name,
+        "epsilon": info.gains.epsilon if info.ude_enabled else None,
+        "ude": info.ude_enabled,
+        "rotor_model": info.vehicle.rotor.model,
+        "attitude_hz": info.gains.attitude_hz,
+        "position_hz": info.gains.position_hz,
+        "plant_hz": info.plant_hz,
         "formation_size_error_max_m": float(np.max(np.abs(L_err))),
         "formation_size_error_final_m": float(L_err[-1]),
         "formation_size_error_steady_m": float(np.mean(L_err[tail])),
@@ -185,18 +248,19 @@ def summarize(res: RunResult, sim: Simulation, wall_s: float) -> dict[str, objec
         "yaw_error_max_rad": float(max(np.max(y) for y in yaw_err)),
         "alpha_max_rad": float(np.max(np.abs(res.col("alpha_rad")))),
         "beta_max_rad": float(np.max(np.abs(res.col("beta_rad")))),
-        "tension_min_n": float(sim.plant.min_tension_n),
-        "slack_events": int(sim.plant.slack_events),
-        "slack_time_s": float(sim.plant.slack_time_s),
-        "peer_packets_missing": int(sum(fs.peer_missing for fs in sim.stacks)),
-        "nan_rejects": int(sum(fs.nan_rejects for fs in sim.stacks)),
+        "tension_min_n": float(info.tension_min_n),
+        "slack_events": int(info.slack_events),
+        "slack_time_s": float(info.slack_time_s),
+        "peer_packets_missing": int(info.peer_packets_missing),
+        "nan_rejects": int(info.nan_rejects),
         "all_finite": finite,
         "sim_time_s": float(t[-1]),
-        "sim_wall_s": float(wall_s),
-        "real_time_factor": float(t[-1] / wall_s) if wall_s > 0 else math.inf,
+        "sim_wall_s": float(info.wall_s),
+        "real_time_factor": float(t[-1] / info.wall_s) if info.wall_s > 0 else math.inf,
     }
-    if sim.scenario.walls:
-        summary["corridor_clearance_min_m"] = corridor_clearance(res, sim.scenario)
+    if info.scenario.walls:
+        summary["corridor_clearance_min_m"] = corridor_clearance(res, info.scenario)
+    summary.update(info.extra)
     return summary
 
 
