@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/ycable sim scenario1
+	$(VENV)/bin/ycable sitl scenario1
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
@@ -26,6 +26,7 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/sim_speed.py
+	$(PY) bench/sitl_speed.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

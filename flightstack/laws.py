@@ -295,3 +295,15 @@ def robust_input(
         s = u_t[k] + u_c[k]
         ude_int[k] += s * dt
         u[k] = s - f_hat[k]
+
+
+@njit(cache=True)
+def body_to_ned(euler: np.ndarray, v_b: np.ndarray, out: np.ndarray) -> None:
+    """out = R_B^I(euler) v_b with R of (4): a body-frame vector (e.g. V^B) in NED."""
+    cf, sf = math.cos(euler[0]), math.sin(euler[0])
+    ct, st = math.cos(euler[1]), math.sin(euler[1])
+    cp, sp = math.cos(euler[2]), math.sin(euler[2])
+    x, y, z = v_b[0], v_b[1], v_b[2]
+    out[0] = ct * cp * x + (sf * st * cp - sp * cf) * y + (cf * st * cp + sp * sf) * z
+    out[1] = ct * sp * x + (sf * st * sp + cp * cf) * y + (cf * st * sp - cp * sf) * z
+    out[2] = -st * x + ct * sf * y + ct * cf * z

@@ -14,7 +14,6 @@ import numpy as np
 from sim_plant import dynamics as dyn
 from ycable.config import VehicleParams
 
-
 FAULT_REASONS = {
     dyn.STATUS_NON_FINITE: "the state became non-finite",
     dyn.STATUS_CABLE_LIMIT: "the vehicles reached 2 l_q apart: the Y-cable geometry is singular there",

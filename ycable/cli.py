@@ -408,7 +408,77 @@ def register_plot(sub: Any) -> None:
 # ----------------------------------------------------------------------------------------------
 # entry point
 
-SUBCOMMANDS: list[Register] = [register_sim, register_sweep, register_plot]
+# ----------------------------------------------------------------------------------------------
+# ycable sitl / plant / flightstack
+
+
+def cmd_sitl(args: argparse.Namespace) -> int:
+    """Run a scenario as three processes (plant, two flight stacks) over MAVLink and Zenoh."""
+    from ycable.sitl import SitlError, run_sitl
+
+    with user_input():
+        setup = load_setup(args)
+        if args.speed is not None and not args.realtime:
+            raise ValueError("--speed needs --realtime")
+    out_dir = prepare_out_dir(args.out, _run_label(setup.scenario, args.epsilon, not args.no_ude) + "-sitl")
+    _eprint(f"sitl {setup.scenario.name}: plant + 2 flight stacks, run folder {out_dir}")
+    try:
+        result = run_sitl(
+            args.scenario,
+            out_dir,
+            epsilon=args.epsilon,
+            ude=not args.no_ude,
+            duration_s=args.duration,
+            config_dir=Path(args.config_dir) if args.config_dir else None,
+            realtime=args.realtime,
+            speed=args.speed or 1.0,
+        )
+    except SitlError as exc:
+        _eprint(f"error: {exc}")
+        return EXIT_RUNTIME_ERROR
+    paths = output.write_run(result, out_dir, plots=not args.no_plots, walls=setup.scenario.walls)
+    if args.json:
+        print(output.dumps_json({**result.summary, "out_dir": str(out_dir)}))
+        _eprint(f"outputs in {out_dir}")
+    else:
+        print(human_summary(result.summary, paths, result.data.shape[0], result.data.shape[1]))
+        print("  tlogs: " + ", ".join(result.summary.get("tlogs", [])) + "  (mavlogdump.py / MAVExplorer.py)")
+    return EXIT_OK
+
+
+def register_sitl(sub: Any) -> None:
+    p = sub.add_parser("sitl", help="run a scenario as SITL: plant and two flight-stack processes (lockstep)")
+    _add_run_options(p)
+    p.add_argument("--epsilon", type=_positive_float, metavar="E", help="UDE parameter epsilon (T = epsilon T*)")
+    p.add_argument("--realtime", action="store_true", help="pace simulated time to the wall clock")
+    p.add_argument("--speed", type=_positive_float, metavar="X", help="real-time speed factor (with --realtime)")
+    p.set_defaults(func=cmd_sitl)
+
+
+def register_plant(sub: Any) -> None:
+    import sim_plant.__main__ as plant_main
+
+    p = sub.add_parser("plant", help="the SITL plant process (as python -m sim_plant)")
+    plant_main.build_parser(p)
+    p.set_defaults(func=plant_main.run)
+
+
+def register_flightstack(sub: Any) -> None:
+    import flightstack.__main__ as fs_main
+
+    p = sub.add_parser("flightstack", help="one SITL flight-stack process (as python -m flightstack)")
+    fs_main.build_parser(p)
+    p.set_defaults(func=fs_main.run)
+
+
+SUBCOMMANDS: list[Register] = [
+    register_sim,
+    register_sweep,
+    register_plot,
+    register_sitl,
+    register_plant,
+    register_flightstack,
+]
 
 
 def build_parser(subcommands: Sequence[Register] | None = None) -> argparse.ArgumentParser:

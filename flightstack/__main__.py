@@ -1,0 +1,65 @@
+"""``python -m flightstack --instance N``: one vehicle's flight-stack process (also ``ycable flightstack``)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from ycable.config import ConfigError
+
+
+def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    ap = ap or argparse.ArgumentParser(prog="python -m flightstack", description=__doc__)
+    ap.add_argument("scenario", help="scenario name or TOML path (vehicle 1 flies its reference as a mission)")
+    ap.add_argument("--instance", type=int, choices=(0, 1), required=True, help="0: vehicle 1, 1: vehicle 2")
+    ap.add_argument("--out", type=Path, required=True, help="run folder (log rows, stats, .tlog)")
+    ap.add_argument("--hil-ports", default=None, help="P0,P1: the plant's HIL ports")
+    ap.add_argument("--zenoh-ports", default=None, help="Z1,Z2: peer-mode Zenoh ports of vehicle 1 and 2")
+    ap.add_argument("--epsilon", type=float, default=None)
+    ap.add_argument("--no-ude", action="store_true")
+    ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument("--config-dir", type=Path, default=None)
+    return ap
+
+
+def run(args: argparse.Namespace) -> int:
+    from ycable.runconfig import load_run_configs, parse_port_pair
+    from ycable.sitl_flightstack import FlightStackProcess
+
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, datefmt="%H:%M:%S",
+                        format=f"%(asctime)s.%(msecs)03d vehicle{args.instance + 1} %(levelname)s %(message)s")  # fmt: skip
+    try:
+        cfgs = load_run_configs(args.scenario, args.config_dir, args.duration, args.epsilon)
+        sitl = cfgs.sitl
+        if args.hil_ports or args.zenoh_ports:
+            hil = parse_port_pair(args.hil_ports) if args.hil_ports else sitl.hil_ports
+            zen = parse_port_pair(args.zenoh_ports) if args.zenoh_ports else sitl.zenoh_ports
+            from dataclasses import replace
+
+            cfgs = replace(cfgs, sitl=sitl.with_ports(hil, zen))
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    proc = FlightStackProcess(args.instance, cfgs, args.out, ude_enabled=not args.no_ude)
+    try:
+        proc.connect()
+        proc.run()
+    except ConnectionError as exc:
+        logging.getLogger("flightstack").error("%s", exc)
+        return 3
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        proc.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

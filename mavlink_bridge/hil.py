@@ -1,0 +1,223 @@
+"""PX4's simulator interface (HIL messages) between the plant and the flight stacks, over TCP.
+
+The plant is the TCP server on 4560 + instance; the flight stack connects and sends a HEARTBEAT;
+then, each lockstep step, the plant sends HIL_SENSOR (IMU), ODOMETRY (local NED pose, body-frame
+velocity and rates, like a motion-capture feed) and, at a lower rate, HIL_STATE_QUATERNION (ground
+truth), all stamped with the simulated ``time_usec``; the flight stack answers HIL_ACTUATOR_CONTROLS
+with the same ``time_usec`` (normalized motor commands in PX4's quad-X order, the armed bit in
+``mode``, the lockstep bit in ``flags``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import time
+from collections.abc import Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from mavlink_bridge.tlog import TlogWriter
+
+log = logging.getLogger(__name__)
+
+HIL_FLAG_LOCKSTEP = 1
+MODE_ARMED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+FIELDS_ACCEL_GYRO = 0b111111  # HIL_SENSOR fields_updated: xyz accel, xyz gyro
+HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0  # PX4's default SITL home
+EARTH_RADIUS_M = 6378137.0
+UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # MAVLink: NaN in the first element = unknown
+
+
+def quat_from_euler(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
+    """ZYX Euler angles -> unit quaternion (w, x, y, z), body to NED."""
+    cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
+    cp, sp = math.cos(0.5 * theta), math.sin(0.5 * theta)
+    cy, sy = math.cos(0.5 * psi), math.sin(0.5 * psi)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def euler_from_quat(q: tuple[float, float, float, float] | list[float], out: np.ndarray) -> None:
+    """Unit quaternion (w, x, y, z) -> ZYX Euler angles phi, theta, psi into ``out``."""
+    w, x, y, z = (float(v) for v in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    out[0] = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    out[1] = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    out[2] = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+class MavlinkStream:
+    """One MAVLink v2 connection over a connected TCP socket: packing, parsing, counters, tlog.
+
+    Garbage in the byte stream is skipped by pymavlink's robust parser and counted in ``bad_data``;
+    a message of an unexpected type is the caller's to count.
+    """
+
+    def __init__(
+        self,
+        sock: socket.socket,
+        src_system: int,
+        src_component: int,
+        tlog: TlogWriter | None = None,
+        clock_us: Callable[[], int] | None = None,
+    ) -> None:
+        self.sock = sock
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
+        self.mav.robust_parsing = True
+        self.tlog = tlog
+        self.clock_us = clock_us or (lambda: int(time.time() * 1e6))
+        self.bad_data = 0
+        self.received = 0
+        self.sent = 0
+        self.closed = False
+        self._pending: list[mavlink.MAVLink_message] = []
+        # where the time goes (bench/sitl_speed.py): packing+sending, blocked waiting, parsing
+        self.t_send_s = 0.0
+        self.t_wait_s = 0.0
+        self.t_parse_s = 0.0
+
+    def send(self, msg: mavlink.MAVLink_message) -> None:
+        t0 = time.perf_counter()
+        buf = msg.pack(self.mav)
+        self.sock.sendall(buf)
+        self.t_send_s += time.perf_counter() - t0
+        self.sent += 1
+        if self.tlog is not None:
+            self.tlog.write(self.clock_us(), buf)
+
+    def send_many(self, msgs: list[mavlink.MAVLink_message]) -> None:
+        """Pack several messages into one send (one syscall per lockstep step)."""
+        t0 = time.perf_counter()
+        bufs = [m.pack(self.mav) for m in msgs]
+        self.sock.sendall(b"".join(bufs))
+        self.t_send_s += time.perf_counter() - t0
+        self.sent += len(bufs)
+        if self.tlog is not None:
+            now = self.clock_us()
+            for b in bufs:
+                self.tlog.write(now, b)
+
+    def poll(self, timeout_s: float | None) -> list[mavlink.MAVLink_message]:
+        """Messages available now, waiting up to ``timeout_s`` for the first bytes; [] on timeout.
+
+        Sets ``closed`` when the peer closed the connection.
+        """
+        if self._pending:
+            out, self._pending = self._pending, []
+            return out
+        self.sock.settimeout(timeout_s)
+        t0 = time.perf_counter()
+        try:
+            data = self.sock.recv(65536)
+        except TimeoutError:
+            return []
+        except (ConnectionResetError, BrokenPipeError):
+            data = b""
+        finally:
+            self.t_wait_s += time.perf_counter() - t0
+        if not data:
+            self.closed = True
+            return []
+        return self._parse(data)
+
+    def _parse(self, data: bytes) -> list[mavlink.MAVLink_message]:
+        t0 = time.perf_counter()
+        msgs = self.mav.parse_buffer(data) or []
+        self.t_parse_s += time.perf_counter() - t0
+        good = []
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                self.bad_data += 1
+                continue
+            good.append(m)
+            if self.tlog is not None:
+                self.tlog.write(self.clock_us(), m.get_msgbuf())
+        self.received += len(good)
+        return good
+
+    def close(self) -> None:
+        self.closed = True
+        try:
+            self.sock.close()
+        finally:
+            if self.tlog is not None:
+                self.tlog.close()
+
+
+def heartbeat(armed: bool) -> mavlink.MAVLink_heartbeat_message:
+    """A flight stack's HEARTBEAT: a quadrotor with a generic autopilot (it is neither PX4 nor ArduPilot)."""
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+    status = mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY
+    return mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, base, 0, status, 3
+    )
+
+
+def hil_sensor(time_us: int, accel_b: np.ndarray, gyro_b: np.ndarray) -> mavlink.MAVLink_hil_sensor_message:
+    """IMU sample: specific force and body rates in FRD (magnetometer and barometer not simulated)."""
+    return mavlink.MAVLink_hil_sensor_message(
+        time_us, *map(float, accel_b), *map(float, gyro_b), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, FIELDS_ACCEL_GYRO, 0
+    )
+
+
+def odometry(
+    time_us: int, pos_ned: np.ndarray, euler: np.ndarray, vel_b: np.ndarray, omega_b: np.ndarray
+) -> mavlink.MAVLink_odometry_message:
+    """Mocap-style odometry: pose in LOCAL_NED, velocity and rates in BODY_FRD."""
+    return mavlink.MAVLink_odometry_message(
+        time_us,
+        mavlink.MAV_FRAME_LOCAL_NED,
+        mavlink.MAV_FRAME_BODY_FRD,
+        *map(float, pos_ned),
+        quat_from_euler(*map(float, euler)),
+        *map(float, vel_b),
+        *map(float, omega_b),
+        UNKNOWN_COVARIANCE,
+        UNKNOWN_COVARIANCE,
+        0,
+        mavlink.MAV_ESTIMATOR_TYPE_MOCAP,
+        100,
+    )
+
+
+def hil_state_quaternion(
+    time_us: int, pos_ned: np.ndarray, euler: np.ndarray, omega_b: np.ndarray, vel_ned: np.ndarray, acc_b: np.ndarray
+) -> mavlink.MAVLink_hil_state_quaternion_message:
+    """Ground truth, with NED position mapped to latitude/longitude around PX4's default home."""
+    lat = HOME_LAT_DEG + math.degrees(pos_ned[0] / EARTH_RADIUS_M)
+    lon = HOME_LON_DEG + math.degrees(pos_ned[1] / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+    alt_mm = int(round((HOME_ALT_M - pos_ned[2]) * 1000.0))
+    cm = [int(max(-32767, min(32767, round(v * 100.0)))) for v in vel_ned]
+    mg = [int(max(-32767, min(32767, round(a / 9.80665 * 1000.0)))) for a in acc_b]
+    speed_cm = int(min(65535, round(math.hypot(*vel_ned) * 100.0)))
+    return mavlink.MAVLink_hil_state_quaternion_message(
+        time_us,
+        quat_from_euler(*map(float, euler)),
+        *map(float, omega_b),
+        int(round(lat * 1e7)),
+        int(round(lon * 1e7)),
+        alt_mm,
+        *cm,
+        speed_cm,
+        speed_cm,
+        *mg,
+    )
+
+
+def actuator_controls(time_us: int, motors: np.ndarray, armed: bool) -> mavlink.MAVLink_hil_actuator_controls_message:
+    """The flight stack's answer: controls[0..3] = motors in PX4 quad-X order, all zero when disarmed."""
+    controls = [0.0] * 16
+    if armed:
+        for j in range(4):
+            controls[j] = float(motors[j])
+    mode = MODE_ARMED if armed else mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    return mavlink.MAVLink_hil_actuator_controls_message(time_us, controls, mode, HIL_FLAG_LOCKSTEP)

@@ -1,0 +1,199 @@
+"""SITL with real processes, TCP sockets and Zenoh sessions: the same law as in-process, over the wire."""
+
+from __future__ import annotations
+
+import json
+import random
+import re
+import socket
+import threading
+import time
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from flightstack.peer import PeerPacket
+from flightstack.peer_codec import PACKET_SIZE, encode
+from ycable.config import load_gains, load_vehicle
+from ycable.scenario import load_scenario
+from ycable.sim import RunResult, Simulation
+from ycable.sitl import SitlError, SitlRun, free_ports, run_sitl
+
+DURATION_S = 10.0
+POSITION_COLUMNS = [f"q{i}_{a}_m" for i in (1, 2) for a in "xyz"]
+
+
+@cache
+def in_process() -> RunResult:
+    return Simulation(load_scenario("scenario4").with_duration(DURATION_S), load_vehicle(), load_gains()).run()
+
+
+@cache
+def clean_sitl(tmp: str) -> RunResult:
+    return run_sitl("scenario4", Path(tmp) / "clean", duration_s=DURATION_S)
+
+
+@pytest.fixture(scope="module")
+def sitl_dir(tmp_path_factory: pytest.TempPathFactory) -> str:
+    return str(tmp_path_factory.mktemp("sitl"))
+
+
+def _port_is_free(port: int) -> bool:
+    """Nobody listens on it (SO_REUSEADDR: connections lingering in TIME_WAIT do not count)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def test_sitl_matches_the_in_process_run_within_a_millimetre(sitl_dir: str) -> None:
+    """Same classes, same delivery rule: positions agree within 1 mm at every logged sample (float32 on MAVLink)."""
+    sitl, ref = clean_sitl(sitl_dir), in_process()
+    assert sitl.data.shape == ref.data.shape
+    np.testing.assert_array_equal(sitl.col("t_s"), ref.col("t_s"))
+    for name in POSITION_COLUMNS:
+        assert np.max(np.abs(sitl.col(name) - ref.col(name))) < 1e-3, name
+    assert sitl.summary["peer_packets_missing"] == 0
+    assert sitl.summary["formation_size_error_max_m"] == pytest.approx(
+        ref.summary["formation_size_error_max_m"], rel=0.01
+    )
+
+
+def test_sitl_writes_readable_tlogs_per_flight_stack_link(sitl_dir: str) -> None:
+    """One .tlog per flight-stack HIL link, readable by pymavlink with both directions' messages."""
+    out = Path(sitl_dir) / "clean"
+    clean_sitl(sitl_dir)
+    for vid in (1, 2):
+        mlog = mavutil.mavlink_connection(str(out / f"vehicle{vid}_hil.tlog"))
+        types: dict[str, int] = {}
+        while (m := mlog.recv_match()) is not None:
+            types[m.get_type()] = types.get(m.get_type(), 0) + 1
+        steps = int(DURATION_S * load_gains().attitude_hz)
+        assert types["HIL_ACTUATOR_CONTROLS"] == steps + 1
+        assert types["ODOMETRY"] == steps + 1
+        assert types["HIL_SENSOR"] == steps + 1
+        assert types["HEARTBEAT"] >= DURATION_S
+
+
+def test_two_sitl_runs_are_identical(sitl_dir: str) -> None:
+    """Lockstep: a second run gives the identical time series, bit for bit."""
+    again = run_sitl("scenario4", Path(sitl_dir) / "again", duration_s=DURATION_S)
+    np.testing.assert_array_equal(again.data, clean_sitl(sitl_dir).data)
+
+
+def test_killing_vehicle_2_is_detected_within_100_ms_and_shuts_down_cleanly(tmp_path: Path) -> None:
+    """Liveliness: vehicle 1 sees vehicle 2's loss < 100 ms after the kill; the launcher names it and stops all."""
+    killed: dict[str, float] = {}
+    started: list[SitlRun] = []
+
+    def killer(run: SitlRun) -> None:
+        started.append(run)
+
+        def go() -> None:
+            fs2 = run.child("flightstack1")
+            log0 = run.child("flightstack0").stderr_path
+            deadline = time.monotonic() + 60
+            while "connected to the plant" not in log0.read_text() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(1.0)  # well into the run
+            killed["wall"] = time.time()
+            fs2.proc.kill()
+
+        threading.Thread(target=go, daemon=True).start()
+
+    with pytest.raises(SitlError, match="flightstack1") as exc:
+        run_sitl("scenario4", tmp_path, duration_s=600.0, on_started=killer)
+    assert "signal 9" in str(exc.value)
+    run = started[0]
+    for c in run.children:
+        assert c.proc.poll() is not None, f"{c.name} still running"
+    text = run.child("flightstack0").stderr_path.read_text()
+    m = re.search(r"PEER_LOST vehicle=2 wall=([0-9.]+)", text)
+    assert m, text[-2000:]
+    assert 0.0 <= float(m.group(1)) - killed["wall"] < 0.1
+    for port in (*run.hil_ports, *run.zenoh_ports):
+        assert _port_is_free(port), port
+
+
+def _garbage_hil(port: int, stop: threading.Event) -> None:
+    """A second client on vehicle 1's HIL port: random bytes, truncated frames, a stale actuator message."""
+    rng = random.Random(7)
+    mav = mavlink.MAVLink(None, srcSystem=66, srcComponent=1)
+    good = mavlink.MAVLink_hil_actuator_controls_message(123, [1.0] * 16, 129, 1).pack(mav)
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        try:
+            while not stop.is_set():
+                s.sendall(bytes(rng.getrandbits(8) for _ in range(64)))
+                s.sendall(good[: len(good) // 2])
+                s.sendall(good)
+                time.sleep(0.01)
+        except OSError:
+            pass  # the plant closed the link at the end of the run
+
+
+def _garbage_zenoh(port: int, stop: threading.Event) -> None:
+    """A third Zenoh session publishing junk on both vehicles' state keys."""
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps("peer"))
+    cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    rng = random.Random(11)
+    pkt = PeerPacket(vehicle_id=1, seq=0)
+    valid = bytearray(encode(pkt))
+    wrong_version = bytes(valid[:2]) + bytes([99]) + bytes(valid[3:])
+    with zenoh.open(cfg) as session:
+        pubs = [session.declare_publisher(f"ycable/ycable/{v}/state") for v in (1, 2)]
+        while not stop.is_set():
+            for pub in pubs:
+                pub.put(bytes(rng.getrandbits(8) for _ in range(rng.randrange(1, 2 * PACKET_SIZE))))
+                pub.put(bytes(valid[: PACKET_SIZE // 2]))
+                pub.put(wrong_version)
+            time.sleep(0.01)
+
+
+def test_garbage_on_the_hil_port_and_the_zenoh_keys_is_rejected_and_changes_nothing(
+    tmp_path: Path, sitl_dir: str
+) -> None:
+    """Random bytes, truncated and wrong-version packets are dropped and counted; the result is unchanged."""
+    stop = threading.Event()
+    threads: list[threading.Thread] = []
+
+    def inject(run: SitlRun) -> None:
+        def go() -> None:
+            log0 = run.child("flightstack0").stderr_path
+            while "connected to the plant" not in log0.read_text():
+                time.sleep(0.02)
+            for target, arg in ((_garbage_hil, run.hil_ports[0]), (_garbage_zenoh, run.zenoh_ports[0])):
+                t = threading.Thread(target=target, args=(arg, stop), daemon=True)
+                t.start()
+                threads.append(t)
+
+        threading.Thread(target=go, daemon=True).start()
+
+    try:
+        res = run_sitl("scenario4", tmp_path, duration_s=DURATION_S, on_started=inject)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
+    s = res.summary
+    assert s["hil_rejected"][0] > 0  # the intruder's actuator messages were not used
+    zen = s["zenoh"]
+    rejected = sum(v for z in zen for k, v in z.items() if k.startswith("rejected_"))
+    assert rejected > 0
+    np.testing.assert_array_equal(res.data, clean_sitl(sitl_dir).data)
+
+
+def test_free_ports_are_distinct_and_bindable() -> None:
+    """The launcher's port picker gives distinct, bindable ports (parallel runs never collide)."""
+    ports = free_ports(6)
+    assert len(set(ports)) == 6
+    assert all(_port_is_free(p) for p in ports)

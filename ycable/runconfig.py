@@ -1,0 +1,54 @@
+"""Everything one run needs, loaded together: scenario, vehicle, gains, SITL settings."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from ycable.config import CONFIG_DIR, Gains, VehicleParams, load_gains, load_vehicle
+from ycable.scenario import Scenario, load_scenario
+from ycable.sitl_config import SitlConfig, load_sitl
+
+
+@dataclass(frozen=True)
+class RunConfigs:
+    scenario: Scenario
+    vehicle: VehicleParams
+    gains: Gains
+    sitl: SitlConfig
+
+
+def load_run_configs(
+    scenario: str,
+    config_dir: Path | None = None,
+    duration_s: float | None = None,
+    epsilon: float | None = None,
+) -> RunConfigs:
+    """Load the four config files (from ``config_dir`` or the repo's configs/) with CLI overrides."""
+    base = Path(config_dir) if config_dir else CONFIG_DIR
+    name = scenario
+    candidate = base / "scenarios" / f"{scenario}.toml"
+    if config_dir and candidate.is_file():
+        name = str(candidate)
+    sc = load_scenario(name)
+    if duration_s is not None:
+        sc = sc.with_duration(duration_s)
+    gains = load_gains(base / "gains.toml")
+    if epsilon is not None:
+        gains = gains.with_epsilon(epsilon)
+    sitl_path = base / "sitl.toml"
+    sitl = load_sitl(sitl_path if sitl_path.is_file() else None)
+    return RunConfigs(sc, load_vehicle(base / "vehicle.toml"), gains, sitl)
+
+
+def parse_port_pair(text: str) -> tuple[int, int]:
+    """'4560,4561' -> (4560, 4561), with a clear error."""
+    parts = text.split(",")
+    try:
+        a, b = (int(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"expected two ports 'P0,P1', got {text!r}") from None
+    for p in (a, b):
+        if not 1 <= p <= 65535:
+            raise ValueError(f"port out of range: {p}")
+    return a, b

@@ -1,0 +1,83 @@
+"""Typed SITL settings from ``configs/sitl.toml``: HIL ports, the Zenoh link, MAVLink ids."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from ycable.config import CONFIG_DIR, ConfigError, _read_toml, _Table
+
+ZENOH_MODES = ("peer", "client")
+
+
+@dataclass(frozen=True)
+class SitlConfig:
+    hil_host: str = "127.0.0.1"
+    hil_ports: tuple[int, int] = (4560, 4561)
+    ground_truth_rate_hz: float = 50.0
+    connect_timeout_s: float = 30.0
+    lockstep_timeout_s: float = 10.0
+    formation: str = "ycable"
+    zenoh_mode: str = "peer"
+    zenoh_host: str = "127.0.0.1"
+    zenoh_ports: tuple[int, int] = (7447, 7448)
+    router_endpoints: tuple[str, ...] = ()
+    receive_timeout_s: float = 2.0
+    peer_wait_s: float = 20.0
+    system_ids: tuple[int, int] = (1, 2)
+    component_id: int = 1
+    plant_system_id: int = 250
+
+    def with_ports(self, hil: tuple[int, int], zenoh: tuple[int, int]) -> SitlConfig:
+        return replace(self, hil_ports=hil, zenoh_ports=zenoh)
+
+
+def _port(t: _Table, name: str) -> int:
+    v = t.number(name, ge=1, le=65534)
+    if v != int(v):
+        raise t.error(name, f"must be an integer port, got {v:g}")
+    return int(v)
+
+
+def _ident(t: _Table, name: str, value: float) -> int:
+    if value != int(value) or not 1 <= value <= 255:
+        raise t.error(name, f"MAVLink ids are integers in 1..255, got {value:g}")
+    return int(value)
+
+
+def load_sitl(path: str | Path | None = None) -> SitlConfig:
+    path = Path(path) if path else CONFIG_DIR / "sitl.toml"
+    root = _Table(_read_toml(path), path)
+    hil = root.table("hil")
+    zen = root.table("zenoh")
+    mav = root.table("mavlink")
+    hil_base = _port(hil, "base_port")
+    zen_base = _port(zen, "base_port")
+    routers = zen._get("router_endpoints", [])
+    if not isinstance(routers, list) or not all(isinstance(r, str) for r in routers):
+        raise zen.error("router_endpoints", "must be a list of endpoint strings like 'tcp/host:7447'")
+    ids = mav.vector("system_ids", 2)
+    cfg = SitlConfig(
+        hil_host=hil.string("host"),
+        hil_ports=(hil_base, hil_base + 1),
+        ground_truth_rate_hz=hil.number("ground_truth_rate_hz", gt=0),
+        connect_timeout_s=hil.number("connect_timeout_s", gt=0),
+        lockstep_timeout_s=hil.number("lockstep_timeout_s", gt=0),
+        formation=zen.string("formation"),
+        zenoh_mode=zen.string("mode", choices=ZENOH_MODES),
+        zenoh_host=zen.string("host"),
+        zenoh_ports=(zen_base, zen_base + 1),
+        router_endpoints=tuple(routers),
+        receive_timeout_s=zen.number("receive_timeout_s", gt=0),
+        peer_wait_s=zen.number("peer_wait_s", gt=0),
+        system_ids=(_ident(mav, "system_ids", ids[0]), _ident(mav, "system_ids", ids[1])),
+        component_id=_ident(mav, "component_id", mav.number("component_id")),
+        plant_system_id=_ident(mav, "plant_system_id", mav.number("plant_system_id")),
+    )
+    for t in (root, hil, zen, mav):
+        t.done()
+    if cfg.system_ids[0] == cfg.system_ids[1]:
+        raise ConfigError(path, "mavlink.system_ids", "the two vehicles need different system ids")
+    if cfg.zenoh_mode == "client" and not cfg.router_endpoints:
+        raise ConfigError(path, "zenoh.router_endpoints", "client mode needs at least one router endpoint")
+    return cfg
