@@ -28,8 +28,8 @@ def run(args: argparse.Namespace) -> int:
     from ycable.runconfig import load_run_configs, parse_port_pair
     from ycable.sitl_flightstack import FlightStackProcess
 
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr, datefmt="%H:%M:%S",
-                        format=f"%(asctime)s.%(msecs)03d vehicle{args.instance + 1} %(levelname)s %(message)s")  # fmt: skip
+    fmt = f"%(asctime)s.%(msecs)03d vehicle{args.instance + 1} %(levelname)s %(message)s"
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, datefmt="%H:%M:%S", format=fmt)
     try:
         cfgs = load_run_configs(args.scenario, args.config_dir, args.duration, args.epsilon)
         sitl = cfgs.sitl
