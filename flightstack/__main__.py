@@ -21,6 +21,10 @@ def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.Argument
     ap.add_argument("--no-ude", action="store_true")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--config-dir", type=Path, default=None)
+    ap.add_argument(
+        "--offboard-port", type=int, default=None,
+        help="vehicle 1, real-time mode: UDP port for SET_POSITION_TARGET_LOCAL_NED (PX4: 14540 + instance)",
+    )  # fmt: skip
     return ap
 
 
@@ -43,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    proc = FlightStackProcess(args.instance, cfgs, args.out, ude_enabled=not args.no_ude)
+    proc = FlightStackProcess(args.instance, cfgs, args.out, ude_enabled=not args.no_ude,
+                              offboard_port=args.offboard_port if args.instance == 0 else None)  # fmt: skip
     try:
         proc.connect()
         proc.run()

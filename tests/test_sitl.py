@@ -197,3 +197,35 @@ def test_free_ports_are_distinct_and_bindable() -> None:
     ports = free_ports(6)
     assert len(set(ports)) == 6
     assert all(_port_is_free(p) for p in ports)
+
+
+def test_realtime_mode_paces_the_run_and_vehicle_1_follows_an_offboard_stream(tmp_path: Path) -> None:
+    """--realtime --speed 3: wall time ~ sim/3; SET_POSITION_TARGET_LOCAL_NED on the offboard port moves vehicle 1."""
+    stop = threading.Event()
+    target = (0.3, 0.0, -1.2)
+
+    def stream(run: SitlRun) -> None:
+        def go() -> None:
+            mav = mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
+            mask = 0b110111111000  # position only: ignore velocity, acceleration, yaw rate
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                while not stop.is_set():
+                    msg = mavlink.MAVLink_set_position_target_local_ned_message(
+                        0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask, *target, 0, 0, 0, 0, 0, 0, 0.0, 0.0
+                    )
+                    s.sendto(msg.pack(mav), ("127.0.0.1", run.offboard_port))
+                    time.sleep(0.05)
+
+        threading.Thread(target=go, daemon=True).start()
+
+    try:
+        res = run_sitl("scenario4", tmp_path, duration_s=6.0, realtime=True, speed=3.0, on_started=stream)
+    finally:
+        stop.set()
+    assert res.summary["sim_wall_s"] == pytest.approx(2.0, rel=0.15)
+    assert res.col("ref_x_m")[-1] == pytest.approx(target[0])
+    assert res.col("ref_z_m")[-1] == pytest.approx(target[2])
+    assert res.col("q1_x_m")[-1] > 0.2  # it flew there (and vehicle 2 followed through the guidance law)
+    assert res.col("q2_x_m")[-1] > 0.2
+    vstats = json.loads((tmp_path / "vehicle1_stats.json").read_text())
+    assert vstats["offboard"]["accepted"] > 10

@@ -432,6 +432,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
             config_dir=Path(args.config_dir) if args.config_dir else None,
             realtime=args.realtime,
             speed=args.speed or 1.0,
+            free=args.free_ports,
         )
     except SitlError as exc:
         _eprint(f"error: {exc}")
@@ -452,6 +453,10 @@ def register_sitl(sub: Any) -> None:
     p.add_argument("--epsilon", type=_positive_float, metavar="E", help="UDE parameter epsilon (T = epsilon T*)")
     p.add_argument("--realtime", action="store_true", help="pace simulated time to the wall clock")
     p.add_argument("--speed", type=_positive_float, metavar="X", help="real-time speed factor (with --realtime)")
+    p.add_argument(
+        "--free-ports", action="store_true",
+        help="move the run to free ports instead of configs/sitl.toml's (4560+N, 7447+N, 14540)",
+    )  # fmt: skip
     p.set_defaults(func=cmd_sitl)
 
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flightstack.peer import InProcessPeerBus
-from flightstack.trajectory import CH_L, CH_X, CH_YAW, CH_Z, Trajectory
+from flightstack.trajectory import Trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from sim_plant.dynamics import TRUTH_SIZE
 from sim_plant.plant import Plant, PlantFault
@@ -155,7 +155,7 @@ class Simulation:
 
 # --- log rows: the same for the in-process and the SITL harness -----------------------------------
 PLANT_ROW = 2 + TRUTH_SIZE  # t_s, ground truth (sim_plant.dynamics.truth_row), slack flag
-STACK_ROW = 7  # collective thrust command, f_hat of psi, x, y, z, phi, theta
+STACK_ROW = 12  # thrust command, f_hat of psi, x, y, z, phi, theta, the reference xi_d used, L_d
 
 
 def plant_row(plant: Plant, out: np.ndarray) -> None:
@@ -170,6 +170,8 @@ def stack_row(fs: FlightStack, out: np.ndarray) -> None:
     out[0] = fs.conv[0]
     out[1:5] = fs.f_hat_xi
     out[5:7] = fs.f_hat_eta
+    out[7:11] = fs.xi_d  # vehicle 1: its global reference (psi = delta_d, x, y, z)
+    out[11] = fs.formation_size[0]
 
 
 @dataclass
@@ -201,12 +203,10 @@ def build_result(plant_rows: np.ndarray, stack_rows: list[np.ndarray], info: Run
     data[:, 19:22] = tr[:, 18:21]  # alpha, beta, T_p
     data[:, 22] = plant_rows[:, 1 + TRUTH_SIZE]
     data[:, 23:27] = tr[:, 21:25]  # payload position, L
-    traj = Trajectory(info.scenario.reference)
-    for r in range(n):
-        ref = traj.sample(float(t[r]))
-        data[r, 27] = ref[CH_L, 0]
-        data[r, 28:31] = ref[CH_X : CH_Z + 1, 0]
-        data[r, 31] = ref[CH_YAW, 0]
+    lead = stack_rows[0]  # the reference vehicle 1 actually flew (onboard mission or offboard stream)
+    data[:, 27] = lead[:, 11]
+    data[:, 28:31] = lead[:, 8:11]
+    data[:, 31] = lead[:, 7]
     data[:, 32] = stack_rows[0][:, 0]
     data[:, 33] = stack_rows[1][:, 0]
     k = len(BASE_COLUMNS)

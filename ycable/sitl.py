@@ -68,6 +68,7 @@ class SitlRun:
     out_dir: Path
     hil_ports: tuple[int, int]
     zenoh_ports: tuple[int, int]
+    offboard_port: int | None = None
     children: list[Child] = field(default_factory=list)
 
     def child(self, name: str) -> Child:
@@ -124,14 +125,25 @@ def run_sitl(
     speed: float = 1.0,
     hil_ports: tuple[int, int] | None = None,
     zenoh_ports: tuple[int, int] | None = None,
+    offboard_port: int | None = None,
+    free: bool = True,
     on_started: Callable[[SitlRun], None] | None = None,
 ) -> RunResult:
-    """Run one SITL case to completion and return the same RunResult as the in-process harness."""
+    """Run one SITL case to completion and return the same RunResult as the in-process harness.
+
+    ``free``: move the whole run to free ports (parallel runs never collide); otherwise use the ports
+    of configs/sitl.toml (PX4's 4560 + instance, ...). Explicit ports win over both.
+    """
     cfgs = load_run_configs(scenario, config_dir, duration_s, epsilon)
-    if hil_ports is None or zenoh_ports is None:
-        ports = free_ports(4, cfgs.sitl.hil_host)
+    if free:
+        ports = free_ports(5, cfgs.sitl.hil_host)
         hil_ports = hil_ports or (ports[0], ports[1])
         zenoh_ports = zenoh_ports or (ports[2], ports[3])
+        offboard_port = offboard_port or ports[4]
+    else:
+        hil_ports = hil_ports or cfgs.sitl.hil_ports
+        zenoh_ports = zenoh_ports or cfgs.sitl.zenoh_ports
+        offboard_port = offboard_port or cfgs.sitl.offboard_port
     out_dir.mkdir(parents=True, exist_ok=True)
     common = [scenario, "--out", str(out_dir), "--hil-ports", f"{hil_ports[0]},{hil_ports[1]}"]
     if duration_s is not None:
@@ -146,7 +158,9 @@ def run_sitl(
         stack_args += ["--epsilon", repr(epsilon)]
     if not ude:
         stack_args.append("--no-ude")
-    run = SitlRun(out_dir, hil_ports, zenoh_ports)
+    if realtime:  # vehicle 1 takes offboard setpoints only when simulated time is wall time
+        stack_args += ["--offboard-port", str(offboard_port)]
+    run = SitlRun(out_dir, hil_ports, zenoh_ports, offboard_port if realtime else None)
     try:
         run.children.append(_spawn("plant", plant_argv, out_dir))
         for i in (0, 1):

@@ -27,6 +27,7 @@ class SitlConfig:
     system_ids: tuple[int, int] = (1, 2)
     component_id: int = 1
     plant_system_id: int = 250
+    offboard_port: int = 14540
 
     def with_ports(self, hil: tuple[int, int], zenoh: tuple[int, int]) -> SitlConfig:
         return replace(self, hil_ports=hil, zenoh_ports=zenoh)
@@ -73,6 +74,7 @@ def load_sitl(path: str | Path | None = None) -> SitlConfig:
         system_ids=(_ident(mav, "system_ids", ids[0]), _ident(mav, "system_ids", ids[1])),
         component_id=_ident(mav, "component_id", mav.number("component_id")),
         plant_system_id=_ident(mav, "plant_system_id", mav.number("plant_system_id")),
+        offboard_port=_port(mav, "offboard_base_port"),
     )
     for t in (root, hil, zen, mav):
         t.done()

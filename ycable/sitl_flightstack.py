@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from flightstack import laws
+from flightstack.external_reference import ExternalReference
 from flightstack.peer import PeerPacket
 from flightstack.trajectory import Trajectory
 from flightstack.vehicle import FlightStack, Measurements
@@ -43,6 +44,52 @@ def zenoh_config(cfgs: RunConfigs, vehicle_id: int) -> ZenohConfig:
                        receive_timeout_s=s.receive_timeout_s)  # fmt: skip
 
 
+class OffboardInput:
+    """Vehicle 1's offboard/API port (PX4: UDP 14540 + instance): SET_POSITION_TARGET_LOCAL_NED in.
+
+    Only setpoints for our system id (or broadcast 0) in MAV_FRAME_LOCAL_NED are used; everything
+    else is counted as rejected. Polled once per tick without blocking.
+    """
+
+    def __init__(self, host: str, port: int, sysid: int, reference: ExternalReference) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, port))
+        self.sock.setblocking(False)
+        self.sysid = sysid
+        self.reference = reference
+        self.mav = hil.mavlink.MAVLink(None)
+        self.mav.robust_parsing = True
+        self.bad_data = 0
+        self.ignored = 0
+        log.info("vehicle 1: offboard setpoints accepted on udp:%s:%d", host, port)
+
+    def poll(self, t_s: float) -> None:
+        while True:
+            try:
+                data = self.sock.recv(4096)
+            except BlockingIOError:
+                return
+            for m in self.mav.parse_buffer(data) or []:
+                if m.get_type() == "BAD_DATA":
+                    self.bad_data += 1
+                elif m.get_type() != "SET_POSITION_TARGET_LOCAL_NED":
+                    self.ignored += 1
+                elif m.target_system not in (0, self.sysid) or m.coordinate_frame != hil.mavlink.MAV_FRAME_LOCAL_NED:
+                    self.reference.rejected += 1
+                else:
+                    self.reference.update(
+                        t_s, int(m.type_mask), (m.x, m.y, m.z), (m.vx, m.vy, m.vz),
+                        (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate,
+                    )  # fmt: skip
+
+    def stats(self) -> dict[str, int]:
+        r = self.reference
+        return {"accepted": r.accepted, "rejected": r.rejected, "bad_data": self.bad_data, "ignored": self.ignored}
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 class TimedLink:
     """The PeerLink handed to the FlightStack: the Zenoh link, with the time spent in it accounted."""
 
@@ -66,14 +113,27 @@ class TimedLink:
 class FlightStackProcess:
     """One vehicle's harness: HIL link in, motor commands out, peer packets over Zenoh."""
 
-    def __init__(self, instance: int, cfgs: RunConfigs, out_dir: Path, ude_enabled: bool = True) -> None:
+    def __init__(
+        self,
+        instance: int,
+        cfgs: RunConfigs,
+        out_dir: Path,
+        ude_enabled: bool = True,
+        offboard_port: int | None = None,
+    ) -> None:
         self.instance = instance
         self.vehicle_id = instance + 1
         self.cfgs = cfgs
         self.out_dir = out_dir
         self.link = ZenohPeerLink(self.vehicle_id, zenoh_config(cfgs, self.vehicle_id))
         self.link.on_peer_lost = self._peer_lost
-        traj = Trajectory(cfgs.scenario.reference) if self.vehicle_id == 1 else None
+        traj: Trajectory | ExternalReference | None = None
+        self.offboard: OffboardInput | None = None
+        if self.vehicle_id == 1:
+            traj = Trajectory(cfgs.scenario.reference)
+            if offboard_port is not None:  # real-time mode: an offboard companion may fly vehicle 1
+                traj = ExternalReference(traj)
+                self.offboard = OffboardInput(cfgs.sitl.hil_host, offboard_port, cfgs.sitl.system_ids[0], traj)
         self.timed_link = TimedLink(self.link)
         self.fs = FlightStack(self.vehicle_id, cfgs.vehicle, cfgs.gains, self.timed_link, traj, ude_enabled)
         self.meas = Measurements()
@@ -155,6 +215,7 @@ class FlightStackProcess:
             "hil_bad_data": self.stream.bad_data,
             "hil_unexpected": self.unexpected,
             "zenoh": self.link.stats(),
+            "offboard": self.offboard.stats() if self.offboard else None,
             "timing_s": {
                 "hil_wait": self.stream.t_wait_s,
                 "hil_parse": self.stream.t_parse_s,
@@ -178,6 +239,8 @@ class FlightStackProcess:
         if not self._started:
             self.fs.reset(meas)
             self._started = True
+        if self.offboard is not None:
+            self.offboard.poll(meas.t_s)
         self.ticks += 1
         t0 = time.perf_counter()
         motors = self.fs.step(meas)
@@ -187,4 +250,6 @@ class FlightStackProcess:
     def close(self) -> None:
         if self.stream is not None:
             self.stream.close()
+        if self.offboard is not None:
+            self.offboard.close()
         self.link.close()
