@@ -188,9 +188,8 @@ MAV_RESULTS = frozenset(
         mavlink.MAV_RESULT_UNSUPPORTED,
         mavlink.MAV_RESULT_FAILED,
         mavlink.MAV_RESULT_IN_PROGRESS,
-        mavlink.MAV_RESULT_CANCELLED,
     )
-)
+)  # what an on_command hook may answer
 
 CommandHook = Callable[[int, list[float]], tuple[int, str]]
 Address = tuple[str, int]
@@ -637,8 +636,10 @@ class GcsLink:
             return []
 
     # --- messages -------------------------------------------------------------------------------
-    def _time_boot_ms(self) -> int:
-        return int(max(0.0, self._now_s) * MS_PER_S) & UINT32_MAX
+    def _time_boot_ms(self, t_s: float | None = None) -> int:
+        """time_boot_ms of a message: simulated time (of the service call, or of a measurement)."""
+        t = self._now_s if t_s is None else t_s
+        return int(max(0.0, t) * MS_PER_S) & UINT32_MAX
 
     def _heartbeat(self) -> mavlink.MAVLink_heartbeat_message:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
@@ -655,20 +656,21 @@ class GcsLink:
     def _attitude(self) -> list[mavlink.MAVLink_message]:
         if not self._have_state:
             return []
-        e, w = self._euler, self._omega
-        return [mavlink.MAVLink_attitude_message(self._time_boot_ms(), *map(float, e), *map(float, w))]
+        t_ms = self._time_boot_ms(self._t_meas_s)
+        return [mavlink.MAVLink_attitude_message(t_ms, *map(float, self._euler), *map(float, self._omega))]
 
     def _attitude_quaternion(self) -> list[mavlink.MAVLink_message]:
         if not self._have_state:
             return []
+        t_ms = self._time_boot_ms(self._t_meas_s)
         q = quat_from_euler(*map(float, self._euler))
-        return [mavlink.MAVLink_attitude_quaternion_message(self._time_boot_ms(), *q, *map(float, self._omega))]
+        return [mavlink.MAVLink_attitude_quaternion_message(t_ms, *q, *map(float, self._omega))]
 
     def _local_position(self) -> list[mavlink.MAVLink_message]:
         if not self._have_state:
             return []
-        return [mavlink.MAVLink_local_position_ned_message(self._time_boot_ms(), *map(float, self._pos),
-                                                           *map(float, self._vel))]  # fmt: skip
+        t_ms = self._time_boot_ms(self._t_meas_s)
+        return [mavlink.MAVLink_local_position_ned_message(t_ms, *map(float, self._pos), *map(float, self._vel))]
 
     def _attitude_target(self) -> mavlink.MAVLink_attitude_target_message:
         fs = self.stack
@@ -787,7 +789,7 @@ class GcsLink:
         value = float(m.param_value)
         if name not in self.params:
             self._stats["param_sets_refused"] += 1
-            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"PARAM_SET {name!r} refused: unknown parameter")
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"Param rejected: {name!r}: unknown parameter")
             return
         if m.param_type != self.params.spec(name).mav_type:
             ok, reason = False, f"{name}: type {m.param_type}, expected REAL32 ({self.params.spec(name).mav_type})"
@@ -806,7 +808,7 @@ class GcsLink:
             log.info("GCS link: %s set to %g by %s:%d", name, self.params.get(name), *addr)
         else:
             self._stats["param_sets_refused"] += 1
-            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"PARAM_SET refused: {reason}")
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"Param rejected: {reason}")
         if addr not in self._destinations():  # the sender is known by now unless it was just evicted
             self._send(self._param_value(self.params.index(name)), addr)
         self._broadcast(self._param_value(self.params.index(name)))  # every GCS keeps its cache in sync

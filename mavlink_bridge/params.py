@@ -190,6 +190,11 @@ def check_consistency(gains: Gains) -> str:
     return ""
 
 
+def _config_why(exc: ConfigError) -> str:
+    """The message of a ConfigError without its file and key prefix."""
+    return str(exc).split(": ", 2)[-1]
+
+
 def _number(value: object) -> float | None:
     """The value as a float, or None if it is not a real number (bools and strings are not)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -290,7 +295,7 @@ class ParamTable:
         """
         base = self.gains if gains is None else gains
         if not isinstance(name, str) or name not in self._by_name:
-            return f"unknown parameter {name!r}", None, math.nan
+            return f"{name!r}: unknown parameter", None, math.nan
         v = _number(value)
         if v is None:
             return f"{name}: value must be a number, got {type(value).__name__}", None, math.nan
@@ -298,9 +303,9 @@ class ParamTable:
             return f"{name}: value must be finite, got {v!r}", None, v
         spec = self._by_name[name]
         if self.is_read_only(name):
-            return f"{name} is read-only", None, v
+            return f"{name}: read-only", None, v
         if not spec.min <= v <= spec.max:
-            return f"{name} = {v:g} out of range [{spec.min:g}, {spec.max:g}] {spec.unit}", None, v
+            return f"{name}: {v:g} out of range [{spec.min:g}, {spec.max:g}] {spec.unit}", None, v
         if name == FORM_L:
             return "", None, v
         assert spec.put is not None
@@ -308,10 +313,10 @@ class ParamTable:
         try:
             check_stability_condition(new, name)
         except ConfigError as exc:
-            return f"Stability Condition 1: {exc}", None, v
+            return f"{name}: breaks Stability Condition 1: {_config_why(exc)}", None, v
         why = check_consistency(new)
         if why:
-            return why, None, v
+            return f"{name}: {why}", None, v
         return "", new, v
 
     def set(self, name: object, value: object) -> tuple[bool, str, Gains | None]:
@@ -405,7 +410,7 @@ class ParamTable:
         try:
             check_stability_condition(candidate, str(path))
         except ConfigError as exc:
-            raise ParamFileError(path, 0, f"Stability Condition 1: {exc}") from None
+            raise ParamFileError(path, 0, f"{exc.key}: breaks Stability Condition 1: {_config_why(exc)}") from None
         why = check_consistency(candidate)
         if why:
             raise ParamFileError(path, 0, why)

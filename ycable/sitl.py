@@ -24,7 +24,8 @@ import numpy as np
 from ycable.runconfig import load_run_configs
 from ycable.sim import RunInfo, RunResult, build_result
 
-STOP_GRACE_S = 3.0
+STOP_GRACE_S = 3.0  # SIGTERM -> SIGKILL
+FAIL_GRACE_S = 0.5  # after one process fails, the others get this long to notice and log it
 TAIL_LINES = 12
 
 
@@ -188,6 +189,7 @@ def _watch(run: SitlRun) -> None:
             c.returncode = rc
             pending.remove(c)
             if rc != 0:
+                time.sleep(FAIL_GRACE_S)  # e.g. vehicle 1 logs the peer loss it saw through liveliness
                 _stop(run.children)
                 how = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
                 raise SitlError(f"{c.name} failed ({how}); its last stderr lines:\n{c.tail()}")
