@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from functools import cache
 
 import numpy as np
@@ -122,3 +123,18 @@ def test_runs_are_deterministic() -> None:
     a = Simulation(load_scenario("scenario4").with_duration(3.0), load_vehicle(), load_gains()).run()
     b = Simulation(load_scenario("scenario4").with_duration(3.0), load_vehicle(), load_gains()).run()
     assert np.array_equal(a.data, b.data)
+
+
+def test_after_a_payload_release_the_ude_re_estimates_and_the_formation_holds() -> None:
+    """Release at 20 s in hover: the cable force vanishes; L is back within 1 cm of L_d in < 3 s (epsilon 1)."""
+    sc = replace(load_scenario("scenario4"), release_s=20.0, duration_s=40.0)
+    res = Simulation(sc, load_vehicle(), load_gains()).run()
+    t = res.col("t_s")
+    err = np.abs(res.col("L_m") - res.col("L_d_m"))
+    late = np.where((t > 20.0) & (err >= 0.01))[0]
+    recovery_s = t[late[-1]] - 20.0 if len(late) else 0.0
+    assert 0.5 < recovery_s < 3.0  # measured 2.45 s: the estimate has time constant epsilon T* = 1 s
+    assert err[-1] < 1e-4
+    assert np.all(res.col("tension_n")[t > 20.01] == 0.0)
+    # the UDE estimate of the y channel follows the vanished lateral pull to zero
+    assert abs(res.col("q1_fhat_y_m_s2")[-1]) < 1e-3 < abs(window(res, "q1_fhat_y_m_s2", 19.0, 19.9)[-1])

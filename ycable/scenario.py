@@ -30,6 +30,7 @@ class Scenario:
     reference: ReferenceSpec
     walls: tuple[Wall, ...] = ()
     vehicle_radius_m: float = 0.0
+    release_s: float | None = None  # open the release hook at this time (the payload drops)
     source: str = ""
 
     def with_duration(self, duration_s: float) -> Scenario:
@@ -79,6 +80,11 @@ def load_scenario(name_or_path: str) -> Scenario:
     )
     walls: list[Wall] = []
     radius = 0.0
+    release_s = None
+    if root.has("events"):
+        ev = root.table("events")
+        release_s = ev.number("release_s", ge=0) if ev.has("release_s") else None
+        ev.done()
     if root.has("corridor"):
         cor = root.table("corridor")
         radius = cor.number("vehicle_radius_m", ge=0)
@@ -97,6 +103,7 @@ def load_scenario(name_or_path: str) -> Scenario:
         reference=spec,
         walls=tuple(walls),
         vehicle_radius_m=radius,
+        release_s=release_s,
         source=str(path),
     )
     for t in (root, init, plant, logt, ref):

@@ -114,6 +114,7 @@ class Simulation:
             fs.reset(self.measure(i))
         row = 0
         fault: str | None = None
+        release_tick = None if sc.release_s is None else int(round(sc.release_s * self.gains.attitude_hz))
         wall0 = time.perf_counter()
         progress_every = max(1, n_ticks // 100)
         for tick in range(n_ticks + 1):
@@ -127,6 +128,8 @@ class Simulation:
                 row += 1
             if tick == n_ticks:
                 break
+            if release_tick is not None and tick == release_tick:
+                self.plant.release_payload()
             try:
                 self.plant.step(self.substeps)
             except PlantFault as exc:
