@@ -422,7 +422,7 @@ class GcsLink:
                 "unknown_messages", "ignored_messages", "not_for_us", "parse_errors", "rx_errors",
                 "handler_errors", "hook_errors", "truth_errors", "tx_messages", "tx_errors", "commands",
                 "commands_accepted", "commands_refused", "param_sets_accepted", "param_sets_refused",
-                "statustexts", "heartbeats",
+                "statustexts", "heartbeats", "bad_state",
             ),
             0,
         )  # fmt: skip
@@ -451,7 +451,15 @@ class GcsLink:
         return {s.name: s.hz for s in self._streams.values()}
 
     def update_state(self, meas: Measurements) -> None:
-        """Copy this tick's measurements (the caller reuses its Measurements object)."""
+        """Copy this tick's measurements (the caller reuses its Measurements object).
+
+        A non-finite measurement (which the flight stack rejects too) is not shown: the last good
+        state stays in the telemetry and ``stats()["bad_state"]`` counts it.
+        """
+        arrays = (meas.pos_ned_m, meas.vel_ned_m_s, meas.euler_rad, meas.omega_b_rad_s)
+        if not (math.isfinite(meas.t_s) and all(np.isfinite(a).all() for a in arrays)):
+            self._stats["bad_state"] += 1
+            return
         self._t_meas_s = float(meas.t_s)
         np.copyto(self._pos, meas.pos_ned_m)
         np.copyto(self._vel, meas.vel_ned_m_s)
@@ -604,11 +612,15 @@ class GcsLink:
         out += [a for a in self._gcs if a != self.gcs_addr]
         return out
 
-    def _send(self, msg: mavlink.MAVLink_message, addr: Address) -> None:
+    def _dest_for(self, addr: Address) -> _Destination:
         dest = self._dest.get(addr)
         if dest is None:
             packer = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
             dest = self._dest[addr] = _Destination(packer)
+        return dest
+
+    def _send(self, msg: mavlink.MAVLink_message, addr: Address) -> None:
+        dest = self._dest_for(addr)
         try:
             buf = msg.pack(dest.packer)
         except Exception:
@@ -753,9 +765,7 @@ class GcsLink:
         if not self._for_us(m.target_system, m.target_component):
             return
         self._sync_params()
-        if addr not in self._dest:
-            self._dest[addr] = _Destination(mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid))
-        self._dest[addr].param_queue = deque(range(len(self.params)))  # a new request restarts the list
+        self._dest_for(addr).param_queue = deque(range(len(self.params)))  # a new request restarts the list
         self._send_param_queues()
 
     def _send_param_queues(self) -> None:

@@ -29,6 +29,7 @@ FIELDS_ACCEL_GYRO = 0b111111  # HIL_SENSOR fields_updated: xyz accel, xyz gyro
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0  # PX4's default SITL home
 EARTH_RADIUS_M = 6378137.0
 UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # MAVLink: NaN in the first element = unknown
+GRIPPER_RELEASE = 0.0  # MAV_CMD_DO_GRIPPER param2: 0 release, 1 grab
 
 
 def quat_from_euler(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
@@ -221,3 +222,10 @@ def actuator_controls(time_us: int, motors: np.ndarray, armed: bool) -> mavlink.
             controls[j] = float(motors[j])
     mode = MODE_ARMED if armed else mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     return mavlink.MAVLink_hil_actuator_controls_message(time_us, controls, mode, HIL_FLAG_LOCKSTEP)
+
+
+def gripper_release(target_system: int) -> mavlink.MAVLink_command_long_message:
+    """The flight stack asks the plant to open the Y cable's release hook (MAV_CMD_DO_GRIPPER)."""
+    return mavlink.MAVLink_command_long_message(
+        target_system, 0, mavlink.MAV_CMD_DO_GRIPPER, 0, 1.0, GRIPPER_RELEASE, 0, 0, 0, 0, 0
+    )

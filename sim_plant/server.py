@@ -81,6 +81,7 @@ class PlantServer:
         self.sel = selectors.DefaultSelector()
         self.links = [VehicleLink(i, self._listen(sitl.hil_host, port)) for i, port in enumerate(sitl.hil_ports)]
         self.fault: str | None = None
+        self.release_t_s: float | None = None
         self.t_physics_s = 0.0
         self.t_sensors_s = 0.0
         self.t_answers_s = 0.0
@@ -144,6 +145,9 @@ class PlantServer:
                 link.connected = True
                 log.info("vehicle %d: flight stack sysid %d online", link.index + 1, m.get_srcSystem())  # type: ignore[attr-defined]
             return
+        if mtype == "COMMAND_LONG" and m.command == hil.mavlink.MAV_CMD_DO_GRIPPER:  # type: ignore[attr-defined]
+            self._gripper(link, stream, m)
+            return
         if mtype != "HIL_ACTUATOR_CONTROLS":
             return
         t_us = int(m.time_usec)  # type: ignore[attr-defined]
@@ -154,6 +158,18 @@ class PlantServer:
         armed = bool(m.mode & hil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)  # type: ignore[attr-defined]
         self.plant.set_motor_commands(link.index, controls if armed else np.zeros(4))
         link.answered_us = t_us
+
+    def _gripper(self, link: VehicleLink, stream: MavlinkStream, m: object) -> None:
+        """The release hook of the Y cable, forwarded by a flight stack: applied at this step boundary."""
+        release = m.param2 == hil.GRIPPER_RELEASE  # type: ignore[attr-defined]
+        if release and not self.plant.released:
+            self.plant.release_payload()
+            self.release_t_s = self.plant.t_s
+            result = hil.mavlink.MAV_RESULT_ACCEPTED
+            log.warning("payload released at t = %.3f s (requested by vehicle %d)", self.plant.t_s, link.index + 1)
+        else:
+            result = hil.mavlink.MAV_RESULT_DENIED  # already released, or "grab": the hook cannot re-attach
+        stream.send(hil.mavlink.MAVLink_command_ack_message(hil.mavlink.MAV_CMD_DO_GRIPPER, result))
 
     # -- the run ----------------------------------------------------------------------------------
     def wait_for_vehicles(self) -> None:
@@ -239,6 +255,7 @@ class PlantServer:
                 for link in self.links
             ],
             "vehicles_lost": [link.index + 1 for link in self.links if link.lost],
+            "payload_released_s": self.release_t_s,
             "timing_s": {
                 "physics": self.t_physics_s,
                 "sensors_encode_send": self.t_sensors_s,
