@@ -6,9 +6,11 @@ import argparse
 import logging
 import signal
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from ycable.config import ConfigError
+from ycable.runconfig import PORTS_HELP
 
 
 def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -16,40 +18,30 @@ def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.Argument
     ap.add_argument("scenario", help="scenario name or TOML path (vehicle 1 flies its reference as a mission)")
     ap.add_argument("--instance", type=int, choices=(0, 1), required=True, help="0: vehicle 1, 1: vehicle 2")
     ap.add_argument("--out", type=Path, required=True, help="run folder (log rows, stats, .tlog)")
-    ap.add_argument("--hil-ports", default=None, help="P0,P1: the plant's HIL ports")
-    ap.add_argument("--zenoh-ports", default=None, help="Z1,Z2: peer-mode Zenoh ports of vehicle 1 and 2")
+    ap.add_argument("--ports", default=None, help=PORTS_HELP)
+    ap.add_argument("--realtime", action="store_true", help="real-time run: vehicle 1 takes offboard setpoints")
     ap.add_argument("--epsilon", type=float, default=None)
     ap.add_argument("--no-ude", action="store_true")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--config-dir", type=Path, default=None)
-    ap.add_argument(
-        "--offboard-port", type=int, default=None,
-        help="vehicle 1, real-time mode: UDP port for SET_POSITION_TARGET_LOCAL_NED (PX4: 14540 + instance)",
-    )  # fmt: skip
     return ap
 
 
 def run(args: argparse.Namespace) -> int:
-    from ycable.runconfig import load_run_configs, parse_port_pair
+    from ycable.runconfig import load_run_configs, parse_ports
     from ycable.sitl_flightstack import FlightStackProcess
 
     fmt = f"%(asctime)s.%(msecs)03d vehicle{args.instance + 1} %(levelname)s %(message)s"
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, datefmt="%H:%M:%S", format=fmt)
     try:
         cfgs = load_run_configs(args.scenario, args.config_dir, args.duration, args.epsilon)
-        sitl = cfgs.sitl
-        if args.hil_ports or args.zenoh_ports:
-            hil = parse_port_pair(args.hil_ports) if args.hil_ports else sitl.hil_ports
-            zen = parse_port_pair(args.zenoh_ports) if args.zenoh_ports else sitl.zenoh_ports
-            from dataclasses import replace
-
-            cfgs = replace(cfgs, sitl=sitl.with_ports(hil, zen))
+        if args.ports:
+            cfgs = replace(cfgs, sitl=cfgs.sitl.with_all_ports(parse_ports(args.ports, len(cfgs.sitl.all_ports()))))
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    proc = FlightStackProcess(args.instance, cfgs, args.out, ude_enabled=not args.no_ude,
-                              offboard_port=args.offboard_port if args.instance == 0 else None)  # fmt: skip
+    proc = FlightStackProcess(args.instance, cfgs, args.out, ude_enabled=not args.no_ude, realtime=args.realtime)
     try:
         proc.connect()
         proc.run()

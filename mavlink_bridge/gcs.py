@@ -434,6 +434,10 @@ class GcsLink:
         host, port = self._sock.getsockname()[:2]
         return str(host), int(port)
 
+    def add_handler(self, msg_type: str, handler: Callable[[mavlink.MAVLink_message, Address], None]) -> None:
+        """Handle one more message type (e.g. SET_POSITION_TARGET_LOCAL_NED on the offboard link)."""
+        self._handlers[msg_type] = handler
+
     def known_gcs(self) -> list[Address]:
         """Addresses of the ground stations currently remembered, oldest first."""
         return list(self._gcs)

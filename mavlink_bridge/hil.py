@@ -30,6 +30,7 @@ HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0  # PX4's def
 EARTH_RADIUS_M = 6378137.0
 UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # MAVLink: NaN in the first element = unknown
 GRIPPER_RELEASE = 0.0  # MAV_CMD_DO_GRIPPER param2: 0 release, 1 grab
+RELEASED_NAME = "RELEASED"  # NAMED_VALUE_FLOAT from the plant: 1 once the release hook has opened
 
 
 def quat_from_euler(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
@@ -88,7 +89,7 @@ class MavlinkStream:
 
     def send(self, msg: mavlink.MAVLink_message) -> None:
         t0 = time.perf_counter()
-        buf = msg.pack(self.mav)
+        buf = self._pack(msg)
         self.sock.sendall(buf)
         self.t_send_s += time.perf_counter() - t0
         self.sent += 1
@@ -98,7 +99,7 @@ class MavlinkStream:
     def send_many(self, msgs: list[mavlink.MAVLink_message]) -> None:
         """Pack several messages into one send (one syscall per lockstep step)."""
         t0 = time.perf_counter()
-        bufs = [m.pack(self.mav) for m in msgs]
+        bufs = [self._pack(m) for m in msgs]
         self.sock.sendall(b"".join(bufs))
         self.t_send_s += time.perf_counter() - t0
         self.sent += len(bufs)
@@ -106,6 +107,12 @@ class MavlinkStream:
             now = self.clock_us()
             for b in bufs:
                 self.tlog.write(now, b)
+
+    def _pack(self, msg: mavlink.MAVLink_message) -> bytes:
+        """Pack with the next sequence number (pymavlink's pack does not advance it; send does)."""
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return buf
 
     def poll(self, timeout_s: float | None) -> list[mavlink.MAVLink_message]:
         """Messages available now, waiting up to ``timeout_s`` for the first bytes; [] on timeout.
@@ -229,3 +236,12 @@ def gripper_release(target_system: int) -> mavlink.MAVLink_command_long_message:
     return mavlink.MAVLink_command_long_message(
         target_system, 0, mavlink.MAV_CMD_DO_GRIPPER, 0, 1.0, GRIPPER_RELEASE, 0, 0, 0, 0, 0
     )
+
+
+def named_value(time_boot_ms: int, name: str, value: float) -> mavlink.MAVLink_named_value_float_message:
+    """NAMED_VALUE_FLOAT (name char[10]): the simulator's payload truth for the flight stacks."""
+    return mavlink.MAVLink_named_value_float_message(time_boot_ms, name.encode(), float(value))
+
+
+def statustext(severity: int, text: str) -> mavlink.MAVLink_statustext_message:
+    return mavlink.MAVLink_statustext_message(severity, text[:50].encode())

@@ -9,13 +9,14 @@ import sys
 from pathlib import Path
 
 from ycable.config import ConfigError
+from ycable.runconfig import PORTS_HELP
 
 
 def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     ap = ap or argparse.ArgumentParser(prog="python -m sim_plant", description=__doc__)
     ap.add_argument("scenario", help="scenario name or TOML path")
     ap.add_argument("--out", type=Path, required=True, help="run folder for the plant's log rows and stats")
-    ap.add_argument("--hil-ports", default=None, help="P0,P1: TCP ports of the two HIL endpoints")
+    ap.add_argument("--ports", default=None, help=PORTS_HELP)
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--realtime", action="store_true", help="pace simulated time to the wall clock")
     ap.add_argument("--speed", type=float, default=1.0, help="real-time speed factor (with --realtime)")
@@ -25,15 +26,15 @@ def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.Argument
 
 def run(args: argparse.Namespace) -> int:
     from sim_plant.server import LockstepError, PlantServer
-    from ycable.runconfig import load_run_configs, parse_port_pair
+    from ycable.runconfig import load_run_configs, parse_ports
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s.%(msecs)03d plant %(levelname)s %(message)s",
                         datefmt="%H:%M:%S", stream=sys.stderr)  # fmt: skip
     try:
         cfg = load_run_configs(args.scenario, args.config_dir, duration_s=args.duration)
         sitl = cfg.sitl
-        if args.hil_ports:
-            sitl = sitl.with_ports(parse_port_pair(args.hil_ports), sitl.zenoh_ports)
+        if args.ports:
+            sitl = sitl.with_all_ports(parse_ports(args.ports, len(sitl.all_ports())))
         if not args.speed > 0:
             raise ValueError("--speed must be > 0")
     except (ConfigError, ValueError) as exc:

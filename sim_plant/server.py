@@ -82,6 +82,8 @@ class PlantServer:
         self.links = [VehicleLink(i, self._listen(sitl.hil_host, port)) for i, port in enumerate(sitl.hil_ports)]
         self.fault: str | None = None
         self.release_t_s: float | None = None
+        self._event: tuple[int, str] | None = None  # a STATUSTEXT for the stacks with the next sensors
+        self._truth_now = False
         self.t_physics_s = 0.0
         self.t_sensors_s = 0.0
         self.t_answers_s = 0.0
@@ -165,6 +167,7 @@ class PlantServer:
         if release and not self.plant.released:
             self.plant.release_payload()
             self.release_t_s = self.plant.t_s
+            self._truth_now = True  # tell both stacks at once that the hook is open
             result = hil.mavlink.MAV_RESULT_ACCEPTED
             log.warning("payload released at t = %.3f s (requested by vehicle %d)", self.plant.t_s, link.index + 1)
         else:
@@ -198,12 +201,26 @@ class PlantServer:
             np.dot(R.T, specific, out=acc_b)
             np.dot(R.T, vel_ned, out=vel_b)
             msgs = [hil.hil_sensor(t_us, acc_b, om), hil.odometry(t_us, pos, eul, vel_b, om)]
-            if k % self.gt_every == 0:
-                msgs.insert(1, hil.hil_state_quaternion(t_us, pos, eul, om, vel_ned, acc_b))
+            if k % self.gt_every == 0 or self._truth_now:
+                msgs[1:1] = [hil.hil_state_quaternion(t_us, pos, eul, om, vel_ned, acc_b), *self._payload_truth(t_us)]
+            if self._event is not None:
+                msgs.insert(0, hil.statustext(*self._event))
             try:
                 link.stream.send_many(msgs)
             except OSError:
                 link.lost = True
+
+    def _payload_truth(self, t_us: int) -> list[object]:
+        """Ground truth of the formation for the stacks to relay to ground stations (NAMED_VALUE_FLOAT)."""
+        p = self.plant
+        ms = t_us // 1000
+        return [
+            hil.named_value(ms, "L", p.formation_size_m),
+            hil.named_value(ms, "ALPHA", p.alpha),
+            hil.named_value(ms, "BETA", p.beta),
+            hil.named_value(ms, "TENSION", p.tension_n),
+            hil.named_value(ms, hil.RELEASED_NAME, 1.0 if p.released else 0.0),
+        ]
 
     def run(self) -> dict[str, object]:
         """Lockstep until the scenario's end; returns the plant's statistics."""
@@ -223,14 +240,19 @@ class PlantServer:
                 plant_row(self.plant, rows[row])
                 row += 1
             t0 = time.perf_counter()
+            self._event = None
+            self._truth_now = False
             self._await_answers(k)  # also for the last step: the stacks finish their tick before we close
             t1 = time.perf_counter()
             self.t_answers_s += t1 - t0
             if k == n_steps:
                 break
+            slack_before = self.plant.slack_events
             try:
                 self.plant.step(self.substeps)
                 self.t_physics_s += time.perf_counter() - t1
+                if self.plant.slack_events > slack_before:
+                    self._event = (hil.mavlink.MAV_SEVERITY_WARNING, f"Cable slack at t={self.plant.t_s:.2f} s")
             except PlantFault as exc:
                 self.fault = str(exc)
                 log.error("%s", exc)

@@ -213,7 +213,7 @@ def test_realtime_mode_paces_the_run_and_vehicle_1_follows_an_offboard_stream(tm
                     msg = mavlink.MAVLink_set_position_target_local_ned_message(
                         0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask, *target, 0, 0, 0, 0, 0, 0, 0.0, 0.0
                     )
-                    s.sendto(msg.pack(mav), ("127.0.0.1", run.offboard_port))
+                    s.sendto(msg.pack(mav), ("127.0.0.1", run.sitl.api_local_ports[0]))
                     time.sleep(0.05)
 
         threading.Thread(target=go, daemon=True).start()
@@ -228,4 +228,4 @@ def test_realtime_mode_paces_the_run_and_vehicle_1_follows_an_offboard_stream(tm
     assert res.col("q1_x_m")[-1] > 0.2  # it flew there (and vehicle 2 followed through the guidance law)
     assert res.col("q2_x_m")[-1] > 0.2
     vstats = json.loads((tmp_path / "vehicle1_stats.json").read_text())
-    assert vstats["offboard"]["accepted"] > 10
+    assert vstats["offboard_setpoints"]["accepted"] > 10

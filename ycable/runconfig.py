@@ -41,14 +41,21 @@ def load_run_configs(
     return RunConfigs(sc, load_vehicle(base / "vehicle.toml"), gains, sitl)
 
 
-def parse_port_pair(text: str) -> tuple[int, int]:
-    """'4560,4561' -> (4560, 4561), with a clear error."""
-    parts = text.split(",")
+PORTS_HELP = (
+    "all ports of the run, comma-separated: HIL0,HIL1,ZENOH1,ZENOH2,GCS,API_REMOTE0,API_REMOTE1,API_LOCAL0,"
+    "API_LOCAL1 (default: configs/sitl.toml)"
+)
+
+
+def parse_ports(text: str, count: int) -> list[int]:
+    """'4560,4561,...' -> [4560, 4561, ...], exactly ``count`` valid ports, with a clear error."""
     try:
-        a, b = (int(p) for p in parts)
+        ports = [int(p) for p in text.split(",")]
     except ValueError:
-        raise ValueError(f"expected two ports 'P0,P1', got {text!r}") from None
-    for p in (a, b):
+        raise ValueError(f"--ports: expected {count} comma-separated integers, got {text!r}") from None
+    if len(ports) != count:
+        raise ValueError(f"--ports: expected {count} ports, got {len(ports)}")
+    for p in ports:
         if not 1 <= p <= 65535:
-            raise ValueError(f"port out of range: {p}")
-    return a, b
+            raise ValueError(f"--ports: port out of range: {p}")
+    return ports

@@ -23,6 +23,7 @@ import numpy as np
 
 from ycable.runconfig import load_run_configs
 from ycable.sim import RunInfo, RunResult, build_result
+from ycable.sitl_config import SitlConfig
 
 STOP_GRACE_S = 3.0  # SIGTERM -> SIGKILL
 FAIL_GRACE_S = 0.5  # after one process fails, the others get this long to notice and log it
@@ -67,10 +68,16 @@ class SitlRun:
     """Handles of a running SITL (for tests that need to poke at it)."""
 
     out_dir: Path
-    hil_ports: tuple[int, int]
-    zenoh_ports: tuple[int, int]
-    offboard_port: int | None = None
+    sitl: SitlConfig  # with the ports this run uses
     children: list[Child] = field(default_factory=list)
+
+    @property
+    def hil_ports(self) -> tuple[int, int]:
+        return self.sitl.hil_ports
+
+    @property
+    def zenoh_ports(self) -> tuple[int, int]:
+        return self.sitl.zenoh_ports
 
     def child(self, name: str) -> Child:
         return next(c for c in self.children if c.name == name)
@@ -124,44 +131,35 @@ def run_sitl(
     config_dir: Path | None = None,
     realtime: bool = False,
     speed: float = 1.0,
-    hil_ports: tuple[int, int] | None = None,
-    zenoh_ports: tuple[int, int] | None = None,
-    offboard_port: int | None = None,
     free: bool = True,
     on_started: Callable[[SitlRun], None] | None = None,
 ) -> RunResult:
     """Run one SITL case to completion and return the same RunResult as the in-process harness.
 
     ``free``: move the whole run to free ports (parallel runs never collide); otherwise use the ports
-    of configs/sitl.toml (PX4's 4560 + instance, ...). Explicit ports win over both.
+    of configs/sitl.toml (PX4's 4560 + instance, 14550, 14540 + instance, ...).
     """
     cfgs = load_run_configs(scenario, config_dir, duration_s, epsilon)
+    sitl = cfgs.sitl
     if free:
-        ports = free_ports(5, cfgs.sitl.hil_host)
-        hil_ports = hil_ports or (ports[0], ports[1])
-        zenoh_ports = zenoh_ports or (ports[2], ports[3])
-        offboard_port = offboard_port or ports[4]
-    else:
-        hil_ports = hil_ports or cfgs.sitl.hil_ports
-        zenoh_ports = zenoh_ports or cfgs.sitl.zenoh_ports
-        offboard_port = offboard_port or cfgs.sitl.offboard_port
+        sitl = sitl.with_all_ports(free_ports(len(sitl.all_ports()), sitl.hil_host))
     out_dir.mkdir(parents=True, exist_ok=True)
-    common = [scenario, "--out", str(out_dir), "--hil-ports", f"{hil_ports[0]},{hil_ports[1]}"]
+    ports = ",".join(str(p) for p in sitl.all_ports())
+    common = [scenario, "--out", str(out_dir), "--ports", ports]
     if duration_s is not None:
         common += ["--duration", repr(duration_s)]
     if config_dir is not None:
         common += ["--config-dir", str(config_dir)]
     plant_argv = [sys.executable, "-m", "sim_plant", *common]
+    stack_args: list[str] = []
     if realtime:
         plant_argv += ["--realtime", "--speed", repr(speed)]
-    stack_args = ["--zenoh-ports", f"{zenoh_ports[0]},{zenoh_ports[1]}"]
+        stack_args.append("--realtime")  # vehicle 1 takes offboard setpoints only on wall-clock time
     if epsilon is not None:
         stack_args += ["--epsilon", repr(epsilon)]
     if not ude:
         stack_args.append("--no-ude")
-    if realtime:  # vehicle 1 takes offboard setpoints only when simulated time is wall time
-        stack_args += ["--offboard-port", str(offboard_port)]
-    run = SitlRun(out_dir, hil_ports, zenoh_ports, offboard_port if realtime else None)
+    run = SitlRun(out_dir, sitl)
     try:
         run.children.append(_spawn("plant", plant_argv, out_dir))
         for i in (0, 1):

@@ -27,10 +27,23 @@ class SitlConfig:
     system_ids: tuple[int, int] = (1, 2)
     component_id: int = 1
     plant_system_id: int = 250
-    offboard_port: int = 14540
+    gcs_port: int = 14550
+    api_remote_ports: tuple[int, int] = (14540, 14541)
+    api_local_ports: tuple[int, int] = (14580, 14581)
 
     def with_ports(self, hil: tuple[int, int], zenoh: tuple[int, int]) -> SitlConfig:
         return replace(self, hil_ports=hil, zenoh_ports=zenoh)
+
+    def all_ports(self) -> list[int]:
+        """Every port of a run, in the order ``with_all_ports`` takes them."""
+        return [*self.hil_ports, *self.zenoh_ports, self.gcs_port, *self.api_remote_ports, *self.api_local_ports]
+
+    def with_all_ports(self, ports: list[int]) -> SitlConfig:
+        p = list(ports)
+        return replace(
+            self, hil_ports=(p[0], p[1]), zenoh_ports=(p[2], p[3]), gcs_port=p[4],
+            api_remote_ports=(p[5], p[6]), api_local_ports=(p[7], p[8]),
+        )  # fmt: skip
 
 
 def _port(t: _Table, name: str) -> int:
@@ -74,7 +87,9 @@ def load_sitl(path: str | Path | None = None) -> SitlConfig:
         system_ids=(_ident(mav, "system_ids", ids[0]), _ident(mav, "system_ids", ids[1])),
         component_id=_ident(mav, "component_id", mav.number("component_id")),
         plant_system_id=_ident(mav, "plant_system_id", mav.number("plant_system_id")),
-        offboard_port=_port(mav, "offboard_base_port"),
+        gcs_port=_port(mav, "gcs_port"),
+        api_remote_ports=(_port(mav, "api_remote_base_port"), _port(mav, "api_remote_base_port") + 1),
+        api_local_ports=(_port(mav, "api_local_base_port"), _port(mav, "api_local_base_port") + 1),
     )
     for t in (root, hil, zen, mav):
         t.done()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import socket
 import time
 from pathlib import Path
@@ -17,12 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from flightstack import laws
-from flightstack.external_reference import ExternalReference
+from flightstack.commander import Commander
 from flightstack.peer import PeerPacket
 from flightstack.trajectory import Trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from mavlink_bridge import hil
+from mavlink_bridge.gcs import TRUTH_KEYS, GcsLink
 from mavlink_bridge.hil import MavlinkStream
+from mavlink_bridge.params import ParamTable
 from mavlink_bridge.tlog import TlogWriter
 from ycable.runconfig import RunConfigs
 from ycable.zenoh_peer import ZenohConfig, ZenohPeerLink
@@ -42,52 +45,6 @@ def zenoh_config(cfgs: RunConfigs, vehicle_id: int) -> ZenohConfig:
     peer = f"tcp/{s.zenoh_host}:{s.zenoh_ports[2 - vehicle_id]}"
     return ZenohConfig(formation=s.formation, mode="peer", listen=[own], connect=[peer] if vehicle_id == 2 else [],
                        receive_timeout_s=s.receive_timeout_s)  # fmt: skip
-
-
-class OffboardInput:
-    """Vehicle 1's offboard/API port (PX4: UDP 14540 + instance): SET_POSITION_TARGET_LOCAL_NED in.
-
-    Only setpoints for our system id (or broadcast 0) in MAV_FRAME_LOCAL_NED are used; everything
-    else is counted as rejected. Polled once per tick without blocking.
-    """
-
-    def __init__(self, host: str, port: int, sysid: int, reference: ExternalReference) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((host, port))
-        self.sock.setblocking(False)
-        self.sysid = sysid
-        self.reference = reference
-        self.mav = hil.mavlink.MAVLink(None)
-        self.mav.robust_parsing = True
-        self.bad_data = 0
-        self.ignored = 0
-        log.info("vehicle 1: offboard setpoints accepted on udp:%s:%d", host, port)
-
-    def poll(self, t_s: float) -> None:
-        while True:
-            try:
-                data = self.sock.recv(4096)
-            except BlockingIOError:
-                return
-            for m in self.mav.parse_buffer(data) or []:
-                if m.get_type() == "BAD_DATA":
-                    self.bad_data += 1
-                elif m.get_type() != "SET_POSITION_TARGET_LOCAL_NED":
-                    self.ignored += 1
-                elif m.target_system not in (0, self.sysid) or m.coordinate_frame != hil.mavlink.MAV_FRAME_LOCAL_NED:
-                    self.reference.rejected += 1
-                else:
-                    self.reference.update(
-                        t_s, int(m.type_mask), (m.x, m.y, m.z), (m.vx, m.vy, m.vz),
-                        (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate,
-                    )  # fmt: skip
-
-    def stats(self) -> dict[str, int]:
-        r = self.reference
-        return {"accepted": r.accepted, "rejected": r.rejected, "bad_data": self.bad_data, "ignored": self.ignored}
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 class TimedLink:
@@ -119,35 +76,109 @@ class FlightStackProcess:
         cfgs: RunConfigs,
         out_dir: Path,
         ude_enabled: bool = True,
-        offboard_port: int | None = None,
+        realtime: bool = False,
     ) -> None:
         self.instance = instance
         self.vehicle_id = instance + 1
         self.cfgs = cfgs
         self.out_dir = out_dir
+        self.realtime = realtime
+        s = cfgs.sitl
         self.link = ZenohPeerLink(self.vehicle_id, zenoh_config(cfgs, self.vehicle_id))
         self.link.on_peer_lost = self._peer_lost
-        traj: Trajectory | ExternalReference | None = None
-        self.offboard: OffboardInput | None = None
-        if self.vehicle_id == 1:
-            traj = Trajectory(cfgs.scenario.reference)
-            if offboard_port is not None:  # real-time mode: an offboard companion may fly vehicle 1
-                traj = ExternalReference(traj)
-                self.offboard = OffboardInput(cfgs.sitl.hil_host, offboard_port, cfgs.sitl.system_ids[0], traj)
         self.timed_link = TimedLink(self.link)
-        self.fs = FlightStack(self.vehicle_id, cfgs.vehicle, cfgs.gains, self.timed_link, traj, ude_enabled)
+        # vehicle 1 flies the scenario's mission through its commander (hold, take-off, land, formation
+        # commands, and in real-time mode offboard setpoints); vehicle 2 never sees a reference
+        self.commander = Commander(Trajectory(cfgs.scenario.reference)) if self.vehicle_id == 1 else None
+        self.fs = FlightStack(self.vehicle_id, cfgs.vehicle, cfgs.gains, self.timed_link, self.commander, ude_enabled)
+        self.params = ParamTable(cfgs.gains, self.vehicle_id)
+        if self.commander is not None:
+            commander = self.commander
+            self.params.bind_form_l(
+                lambda: float(self.fs.formation_size[0]), lambda v: commander.set_formation_size(self.meas.t_s, v)
+            )
+        sysid = s.system_ids[instance]
+        hooks = {"truth": self._truth, "on_command": self._on_command, "on_release": self._release}
+        self.gcs = GcsLink(self.fs, self.params, sysid, s.component_id, gcs_addr=(s.hil_host, s.gcs_port),
+                           bind=(s.hil_host, 0), in_air=lambda: True, **hooks)  # fmt: skip
+        api_remote = (s.hil_host, s.api_remote_ports[instance])
+        self.api = GcsLink(self.fs, self.params, sysid, s.component_id, gcs_addr=api_remote,
+                           bind=(s.hil_host, s.api_local_ports[instance]), in_air=lambda: True, **hooks)  # fmt: skip
+        if self.commander is not None:
+            self.api.add_handler("SET_POSITION_TARGET_LOCAL_NED", self._setpoint)
+        self.armed = True  # the scenarios start in hover, armed
         self.meas = Measurements()
         self._vel_b = np.zeros(3)
         self._started = False
+        self._truth_values: dict[str, float] = {}
+        self._payload_released = False
+        self._events: list[tuple[int, str]] = []  # STATUSTEXTs raised off the main thread
+        self.setpoints = {"accepted": 0, "rejected": 0}
         self.ticks = 0
         self.overruns = 0
         self.unexpected = 0
         self.stream: MavlinkStream | None = None
         self.t_step_s = 0.0
 
+    # -- hooks of the GCS / API links ----------------------------------------------------------------
+    def _truth(self) -> dict[str, float]:
+        """The simulator's payload truth relayed from the HIL link (a real vehicle would estimate it)."""
+        return self._truth_values
+
+    def _on_command(self, command: int, params: list[float]) -> tuple[int, str]:
+        M = hil.mavlink
+        t = self.meas.t_s
+        if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            arm = params[0] == 1.0
+            if arm and not self.link.peer_alive:
+                return M.MAV_RESULT_DENIED, "Arming refused: the peer vehicle is not on the link"
+            self.armed = arm
+            return M.MAV_RESULT_ACCEPTED, "Armed" if arm else "Disarmed"
+        motion = (M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_LAND, M.MAV_CMD_NAV_LOITER_UNLIM, M.MAV_CMD_CONDITION_YAW)
+        if command in motion and self.commander is None:
+            return M.MAV_RESULT_DENIED, "Vehicle 2 follows vehicle 1: command vehicle 1"
+        if self.commander is None:
+            return M.MAV_RESULT_UNSUPPORTED, ""
+        c = self.commander
+        if command == M.MAV_CMD_NAV_TAKEOFF:
+            ok, why = c.takeoff(t, params[6])  # param7: altitude above the NED origin [m]
+        elif command == M.MAV_CMD_NAV_LAND:
+            ok, why = c.land(t)
+        elif command == M.MAV_CMD_NAV_LOITER_UNLIM:
+            ok, why = c.hold(t)
+        elif command == M.MAV_CMD_CONDITION_YAW:  # formation yaw: param1 deg, param4 1 = relative
+            target = math.radians(params[0]) + (float(self.fs.xi_d[0]) if params[3] == 1.0 else 0.0)
+            ok, why = c.set_formation_yaw(t, target)
+        else:
+            return M.MAV_RESULT_UNSUPPORTED, ""
+        return (M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_DENIED), why
+
+    def _release(self) -> bool:
+        """DO_GRIPPER release from a ground station: forwarded to the plant over the HIL link."""
+        if self.stream is None or self.stream.closed or self._payload_released:
+            return False  # the plant reports the hook's state with its ground truth
+        self.stream.send(hil.gripper_release(self.cfgs.sitl.plant_system_id))
+        return True
+
+    def _setpoint(self, m: object, addr: object) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED on the offboard link: vehicle 1, real-time mode, LOCAL_NED only."""
+        M = hil.mavlink
+        ok = (
+            self.realtime
+            and self.commander is not None
+            and m.target_system in (0, self.cfgs.sitl.system_ids[0])  # type: ignore[attr-defined]
+            and m.coordinate_frame == M.MAV_FRAME_LOCAL_NED  # type: ignore[attr-defined]
+            and self.commander.offboard_setpoint(
+                self.meas.t_s, int(m.type_mask), (m.x, m.y, m.z), (m.vx, m.vy, m.vz),  # type: ignore[attr-defined]
+                (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate,  # type: ignore[attr-defined]
+            )
+        )  # fmt: skip
+        self.setpoints["accepted" if ok else "rejected"] += 1
+
     def _peer_lost(self) -> None:
         # a parseable line for the launcher and the tests: wall time of the detection
         log.warning("PEER_LOST vehicle=%d wall=%.6f sim_t=%.3f", 3 - self.vehicle_id, time.time(), self.meas.t_s)
+        self._events.append((hil.mavlink.MAV_SEVERITY_CRITICAL, f"Peer vehicle {3 - self.vehicle_id} lost"))
 
     def connect(self) -> None:
         s = self.cfgs.sitl
@@ -185,13 +216,13 @@ class FlightStackProcess:
         last_hb_us = 0
         while not self.stream.closed:
             for m in self.stream.poll(5.0):
-                if m.get_type() != "ODOMETRY":
-                    if m.get_type() not in ("HIL_SENSOR", "HIL_STATE_QUATERNION"):
-                        self.unexpected += 1
+                mtype = m.get_type()
+                if mtype != "ODOMETRY":
+                    self._from_plant(mtype, m)
                     continue
                 t0 = time.perf_counter()
                 motors = self._tick(m)
-                out = [hil.actuator_controls(int(m.time_usec), motors, armed=True)]
+                out = [hil.actuator_controls(int(m.time_usec), motors, armed=self.armed)]
                 if int(m.time_usec) - last_hb_us >= HEARTBEAT_PERIOD_US:
                     out.append(hil.heartbeat(armed=True))
                     last_hb_us = int(m.time_usec)
@@ -215,7 +246,9 @@ class FlightStackProcess:
             "hil_bad_data": self.stream.bad_data,
             "hil_unexpected": self.unexpected,
             "zenoh": self.link.stats(),
-            "offboard": self.offboard.stats() if self.offboard else None,
+            "offboard_setpoints": self.setpoints,
+            "gcs": self.gcs.stats(),
+            "api": self.api.stats(),
             "timing_s": {
                 "hil_wait": self.stream.t_wait_s,
                 "hil_parse": self.stream.t_parse_s,
@@ -228,6 +261,25 @@ class FlightStackProcess:
         (self.out_dir / f"vehicle{self.vehicle_id}_stats.json").write_text(json.dumps(stats, indent=2))
         return stats
 
+    def _from_plant(self, mtype: str, m: object) -> None:
+        """Simulator-side messages besides ODOMETRY: payload truth, events, the release's ACK."""
+        if mtype == "NAMED_VALUE_FLOAT":
+            name = m.name.rstrip("\x00")  # type: ignore[attr-defined]
+            if name == hil.RELEASED_NAME:
+                self._payload_released = m.value > 0.5  # type: ignore[attr-defined]
+                return
+            key = TRUTH_KEYS.get(name)
+            if key is not None and math.isfinite(m.value):  # type: ignore[attr-defined]
+                self._truth_values[key] = float(m.value)  # type: ignore[attr-defined]
+        elif mtype == "STATUSTEXT":
+            self.gcs.statustext(m.severity, m.text.rstrip("\x00"))  # type: ignore[attr-defined]
+        elif mtype == "COMMAND_ACK" and m.command == hil.mavlink.MAV_CMD_DO_GRIPPER:  # type: ignore[attr-defined]
+            ok = m.result == hil.mavlink.MAV_RESULT_ACCEPTED  # type: ignore[attr-defined]
+            self.gcs.statustext(hil.mavlink.MAV_SEVERITY_NOTICE if ok else hil.mavlink.MAV_SEVERITY_WARNING,
+                                "Payload released" if ok else "Payload release refused by the plant")  # fmt: skip
+        elif mtype not in ("HIL_SENSOR", "HIL_STATE_QUATERNION"):
+            self.unexpected += 1
+
     def _tick(self, m: object) -> np.ndarray:
         meas = self.meas
         meas.t_s = int(m.time_usec) * 1e-6  # type: ignore[attr-defined]
@@ -239,8 +291,13 @@ class FlightStackProcess:
         if not self._started:
             self.fs.reset(meas)
             self._started = True
-        if self.offboard is not None:
-            self.offboard.poll(meas.t_s)
+        # ground stations first, so a parameter change takes effect on this very tick
+        for link in (self.gcs, self.api):
+            link.armed = self.armed
+            link.update_state(meas)
+            link.service(meas.t_s)
+        while self._events:
+            self.gcs.statustext(*self._events.pop(0))
         self.ticks += 1
         t0 = time.perf_counter()
         motors = self.fs.step(meas)
@@ -250,6 +307,6 @@ class FlightStackProcess:
     def close(self) -> None:
         if self.stream is not None:
             self.stream.close()
-        if self.offboard is not None:
-            self.offboard.close()
+        self.gcs.close()
+        self.api.close()
         self.link.close()
