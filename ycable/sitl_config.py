@@ -28,8 +28,11 @@ class SitlConfig:
     component_id: int = 1
     plant_system_id: int = 250
     gcs_port: int = 14550
+    gcs_service_hz: float = 50.0
     api_remote_ports: tuple[int, int] = (14540, 14541)
     api_local_ports: tuple[int, int] = (14580, 14581)
+    gcs_streams_hz: tuple[tuple[str, float], ...] = ()
+    api_streams_hz: tuple[tuple[str, float], ...] = ()
 
     def with_ports(self, hil: tuple[int, int], zenoh: tuple[int, int]) -> SitlConfig:
         return replace(self, hil_ports=hil, zenoh_ports=zenoh)
@@ -71,6 +74,11 @@ def load_sitl(path: str | Path | None = None) -> SitlConfig:
     if not isinstance(routers, list) or not all(isinstance(r, str) for r in routers):
         raise zen.error("router_endpoints", "must be a list of endpoint strings like 'tcp/host:7447'")
     ids = mav.vector("system_ids", 2)
+    streams = {}
+    for table in ("gcs_streams", "api_streams"):
+        t = root.table(table, required=False)
+        streams[table] = tuple((name, t.number(name, ge=0, le=1000)) for name in sorted(t.data))
+        t.done()
     cfg = SitlConfig(
         hil_host=hil.string("host"),
         hil_ports=(hil_base, hil_base + 1),
@@ -88,11 +96,20 @@ def load_sitl(path: str | Path | None = None) -> SitlConfig:
         component_id=_ident(mav, "component_id", mav.number("component_id")),
         plant_system_id=_ident(mav, "plant_system_id", mav.number("plant_system_id")),
         gcs_port=_port(mav, "gcs_port"),
+        gcs_service_hz=mav.number("gcs_service_hz", gt=0, le=1000),
         api_remote_ports=(_port(mav, "api_remote_base_port"), _port(mav, "api_remote_base_port") + 1),
         api_local_ports=(_port(mav, "api_local_base_port"), _port(mav, "api_local_base_port") + 1),
+        gcs_streams_hz=streams["gcs_streams"],
+        api_streams_hz=streams["api_streams"],
     )
     for t in (root, hil, zen, mav):
         t.done()
+    from mavlink_bridge.gcs import STREAM_IDS
+
+    for table, rates in (("gcs_streams", cfg.gcs_streams_hz), ("api_streams", cfg.api_streams_hz)):
+        for name, _ in rates:
+            if name not in STREAM_IDS:
+                raise ConfigError(path, f"{table}.{name}", f"unknown stream; streams: {', '.join(STREAM_IDS)}")
     if cfg.system_ids[0] == cfg.system_ids[1]:
         raise ConfigError(path, "mavlink.system_ids", "the two vehicles need different system ids")
     if cfg.zenoh_mode == "client" and not cfg.router_endpoints:

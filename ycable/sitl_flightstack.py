@@ -100,13 +100,16 @@ class FlightStackProcess:
         sysid = s.system_ids[instance]
         hooks = {"truth": self._truth, "on_command": self._on_command, "on_release": self._release}
         self.gcs = GcsLink(self.fs, self.params, sysid, s.component_id, gcs_addr=(s.hil_host, s.gcs_port),
-                           bind=(s.hil_host, 0), in_air=lambda: True, **hooks)  # fmt: skip
+                           bind=(s.hil_host, 0), in_air=lambda: True, rates_hz=dict(s.gcs_streams_hz),
+                           **hooks)  # fmt: skip
         api_remote = (s.hil_host, s.api_remote_ports[instance])
         self.api = GcsLink(self.fs, self.params, sysid, s.component_id, gcs_addr=api_remote,
-                           bind=(s.hil_host, s.api_local_ports[instance]), in_air=lambda: True, **hooks)  # fmt: skip
+                           bind=(s.hil_host, s.api_local_ports[instance]), in_air=lambda: True,
+                           rates_hz=dict(s.api_streams_hz), **hooks)  # fmt: skip
         if self.commander is not None:
             self.api.add_handler("SET_POSITION_TARGET_LOCAL_NED", self._setpoint)
         self.armed = True  # the scenarios start in hover, armed
+        self.gcs_every = max(1, int(round(cfgs.gains.attitude_hz / s.gcs_service_hz)))
         self.meas = Measurements()
         self._vel_b = np.zeros(3)
         self._started = False
@@ -119,6 +122,7 @@ class FlightStackProcess:
         self.unexpected = 0
         self.stream: MavlinkStream | None = None
         self.t_step_s = 0.0
+        self.t_gcs_s = 0.0
 
     # -- hooks of the GCS / API links ----------------------------------------------------------------
     def _truth(self) -> dict[str, float]:
@@ -254,6 +258,7 @@ class FlightStackProcess:
                 "hil_parse": self.stream.t_parse_s,
                 "hil_encode_send": self.stream.t_send_s,
                 "flightstack_step_incl_zenoh": self.t_step_s,
+                "gcs_and_api_links": self.t_gcs_s,
                 "zenoh_publish": self.timed_link.t_publish_s,
                 "zenoh_receive": self.timed_link.t_receive_s,
             },
@@ -292,10 +297,13 @@ class FlightStackProcess:
             self.fs.reset(meas)
             self._started = True
         # ground stations first, so a parameter change takes effect on this very tick
-        for link in (self.gcs, self.api):
-            link.armed = self.armed
-            link.update_state(meas)
-            link.service(meas.t_s)
+        if self.ticks % self.gcs_every == 0:  # the MAVLink module's own, slower rate (like PX4's)
+            t0 = time.perf_counter()
+            for link in (self.gcs, self.api):
+                link.armed = self.armed
+                link.update_state(meas)
+                link.service(meas.t_s)
+            self.t_gcs_s += time.perf_counter() - t0
         while self._events:
             self.gcs.statustext(*self._events.pop(0))
         self.ticks += 1
