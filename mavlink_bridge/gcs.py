@@ -86,6 +86,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from flightstack.vehicle import FlightStack, Measurements
 from mavlink_bridge.hil import quat_from_euler
 from mavlink_bridge.params import PARAM_ID_LEN, ParamTable
+from mavlink_bridge.tlog import TlogWriter
 
 log = logging.getLogger(__name__)
 
@@ -337,6 +338,8 @@ class GcsLink:
         on_release: Callable[[], object] | None = None,
         in_air: Callable[[], bool] | None = None,
         armed: bool = True,
+        tlog: TlogWriter | None = None,
+        tlog_epoch_us: int = 0,
     ) -> None:
         if not 1 <= sysid <= 255:
             raise ValueError(f"sysid must be 1..255 (ground stations ignore 0), got {sysid}")
@@ -352,6 +355,9 @@ class GcsLink:
         self.on_release = on_release
         self.in_air = in_air
         self.armed = armed
+        self.tlog = tlog  # the link's traffic as a .tlog, stamped epoch + simulated time
+        self.tlog_epoch_us = tlog_epoch_us
+        self._last_logged: object = None
         self.custom_mode = 0
         self.released = False
         if stack.vehicle_id == 1 and not params.form_l_bound:
@@ -560,6 +566,8 @@ class GcsLink:
                 continue
             good += 1
             self._stats["rx_messages"] += 1
+            if self.tlog is not None:
+                self.tlog.write(self._tlog_stamp(), m.get_msgbuf())
             self._note_gcs(addr, m)
             handler = self._handlers.get(kind)
             if handler is None:
@@ -623,6 +631,9 @@ class GcsLink:
             dest = self._dest[addr] = _Destination(packer)
         return dest
 
+    def _tlog_stamp(self) -> int:
+        return self.tlog_epoch_us + int(round(self._now_s * US_PER_S))
+
     def _send(self, msg: mavlink.MAVLink_message, addr: Address) -> None:
         dest = self._dest_for(addr)
         try:
@@ -635,6 +646,9 @@ class GcsLink:
         try:
             self._sock.sendto(buf, addr)
             self._stats["tx_messages"] += 1
+            if self.tlog is not None and msg is not self._last_logged:  # a broadcast is logged once
+                self._last_logged = msg
+                self.tlog.write(self._tlog_stamp(), buf)
         except OSError as exc:
             self._stats["tx_errors"] += 1
             log.debug("GCS link: send to %s failed: %s", addr, exc)

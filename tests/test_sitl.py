@@ -229,3 +229,21 @@ def test_realtime_mode_paces_the_run_and_vehicle_1_follows_an_offboard_stream(tm
     assert res.col("q2_x_m")[-1] > 0.2
     vstats = json.loads((tmp_path / "vehicle1_stats.json").read_text())
     assert vstats["offboard_setpoints"]["accepted"] > 10
+
+
+def test_plot_draws_the_figures_from_the_ground_station_tlogs(sitl_dir: str) -> None:
+    """`ycable plot RUN_DIR --from-tlog`: the GCS links' tlogs alone rebuild L, alpha and the UDE estimates."""
+    from ycable.cli import main
+    from ycable.tlog_result import find_tlogs, result_from_tlogs
+
+    out = Path(sitl_dir) / "clean"
+    ref = clean_sitl(sitl_dir)
+    res = result_from_tlogs(find_tlogs(out))
+    assert res.data.shape[0] >= DURATION_S * 10 - 1  # NAMED_VALUE_FLOAT at 10 Hz
+    t_ref = ref.col("t_s")
+    for name in ("L_m", "L_d_m", "q1_fhat_y_m_s2", "q2_x_m"):
+        got = res.col(name)
+        want = np.interp(res.col("t_s"), t_ref, ref.col(name))
+        assert np.nanmax(np.abs(got - want)) < 2e-3, name  # float32 telemetry, sampled between log rows
+    assert main(["plot", str(out), "--from-tlog", "--out", str(out / "from-tlog")]) == 0
+    assert {p.name for p in (out / "from-tlog").glob("*.png")} >= {"fig_formation.png", "fig_ude.png"}

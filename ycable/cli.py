@@ -385,28 +385,35 @@ def register_sweep(sub: Any) -> None:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    """Re-draw the figures of an existing run folder from its timeseries.csv."""
+    """Draw the paper-style figures of a run folder (its timeseries.csv) or of telemetry logs (.tlog)."""
     from ycable import plots  # matplotlib is slow to import: only when drawing
+    from ycable.tlog_result import find_tlogs, result_from_tlogs
 
-    run_dir = Path(args.run_dir)
+    src = Path(args.source)
     with user_input():
         walls = load_scenario(args.scenario).walls if args.scenario else ()
-        result = output.read_timeseries(run_dir)
-    figures = plots.draw_all(result, run_dir, walls=walls)
+        if src.is_dir() and (src / "timeseries.csv").exists() and not args.from_tlog:
+            result, out_dir = output.read_timeseries(src), src
+        else:
+            tlogs = find_tlogs(src)
+            result = result_from_tlogs(tlogs)
+            out_dir = Path(args.out) if args.out else (src if src.is_dir() else src.parent) / f"{src.stem}-plots"
+            out_dir.mkdir(parents=True, exist_ok=True)
+            _eprint(f"from {', '.join(str(t) for t in tlogs)}: {result.data.shape[0]} samples")
+    figures = plots.draw_all(result, out_dir, walls=walls)
     for f in figures:
         print(f)
     return EXIT_OK
 
 
 def register_plot(sub: Any) -> None:
-    p = sub.add_parser("plot", help="re-draw the figures of a run folder")
-    p.add_argument("run_dir", metavar="RUN_DIR", help="a folder written by `ycable sim`")
+    p = sub.add_parser("plot", help="draw the figures of a run folder or of a .tlog")
+    p.add_argument("source", metavar="RUN_DIR_OR_TLOG", help="a run folder of `ycable sim/sitl`, or a .tlog")
+    p.add_argument("--from-tlog", action="store_true", help="use a run folder's GCS tlogs instead of timeseries.csv")
+    p.add_argument("--out", metavar="DIR", help="figure folder for a tlog (default: next to it)")
     p.add_argument("--scenario", metavar="SCENARIO", help="scenario whose corridor walls to draw in the top view")
     p.set_defaults(func=cmd_plot)
 
-
-# ----------------------------------------------------------------------------------------------
-# entry point
 
 # ----------------------------------------------------------------------------------------------
 # ycable sitl / plant / flightstack

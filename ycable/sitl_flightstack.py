@@ -99,13 +99,16 @@ class FlightStackProcess:
             )
         sysid = s.system_ids[instance]
         hooks = {"truth": self._truth, "on_command": self._on_command, "on_release": self._release}
+        vid = self.vehicle_id
         self.gcs = GcsLink(self.fs, self.params, sysid, s.component_id, gcs_addr=(s.hil_host, s.gcs_port),
                            bind=(s.hil_host, 0), in_air=lambda: True, rates_hz=dict(s.gcs_streams_hz),
+                           tlog=TlogWriter(out_dir / f"vehicle{vid}_gcs.tlog"), tlog_epoch_us=TLOG_EPOCH_US,
                            **hooks)  # fmt: skip
         api_remote = (s.hil_host, s.api_remote_ports[instance])
         self.api = GcsLink(self.fs, self.params, sysid, s.component_id, gcs_addr=api_remote,
                            bind=(s.hil_host, s.api_local_ports[instance]), in_air=lambda: True,
-                           rates_hz=dict(s.api_streams_hz), **hooks)  # fmt: skip
+                           rates_hz=dict(s.api_streams_hz), tlog=TlogWriter(out_dir / f"vehicle{vid}_api.tlog"),
+                           tlog_epoch_us=TLOG_EPOCH_US, **hooks)  # fmt: skip
         if self.commander is not None:
             self.api.add_handler("SET_POSITION_TARGET_LOCAL_NED", self._setpoint)
         self.armed = True  # the scenarios start in hover, armed
@@ -315,6 +318,8 @@ class FlightStackProcess:
     def close(self) -> None:
         if self.stream is not None:
             self.stream.close()
-        self.gcs.close()
-        self.api.close()
+        for link in (self.gcs, self.api):
+            link.close()
+            if link.tlog is not None:
+                link.tlog.close()
         self.link.close()
