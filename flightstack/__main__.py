@@ -20,6 +20,7 @@ def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.Argument
     ap.add_argument("--out", type=Path, required=True, help="run folder (log rows, stats, .tlog)")
     ap.add_argument("--ports", default=None, help=PORTS_HELP)
     ap.add_argument("--realtime", action="store_true", help="real-time run: vehicle 1 takes offboard setpoints")
+    ap.add_argument("--params", type=Path, default=None, help="a QGroundControl .params file to load at start")
     ap.add_argument("--epsilon", type=float, default=None)
     ap.add_argument("--no-ude", action="store_true")
     ap.add_argument("--duration", type=float, default=None)
@@ -41,7 +42,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    proc = FlightStackProcess(args.instance, cfgs, args.out, ude_enabled=not args.no_ude, realtime=args.realtime)
+    try:
+        proc = FlightStackProcess(args.instance, cfgs, args.out, not args.no_ude, args.realtime, args.params)
+    except (ConfigError, ValueError) as exc:  # e.g. a bad line in --params: nothing was applied
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     try:
         proc.connect()
         proc.run()

@@ -77,6 +77,7 @@ class FlightStackProcess:
         out_dir: Path,
         ude_enabled: bool = True,
         realtime: bool = False,
+        params_file: Path | None = None,
     ) -> None:
         self.instance = instance
         self.vehicle_id = instance + 1
@@ -92,6 +93,8 @@ class FlightStackProcess:
         self.commander = Commander(Trajectory(cfgs.scenario.reference)) if self.vehicle_id == 1 else None
         self.fs = FlightStack(self.vehicle_id, cfgs.vehicle, cfgs.gains, self.timed_link, self.commander, ude_enabled)
         self.params = ParamTable(cfgs.gains, self.vehicle_id)
+        if params_file is not None:  # QGroundControl .params file, checked as a whole before anything applies
+            self.fs.apply_gains(self.params.load(params_file))
         if self.commander is not None:
             commander = self.commander
             self.params.bind_form_l(
@@ -244,6 +247,7 @@ class FlightStackProcess:
                 if time.perf_counter() - t0 > period_s:
                     self.overruns += 1
         np.save(self.out_dir / f"vehicle{self.vehicle_id}_rows.npy", rows[:row])
+        self.params.save(self.out_dir / f"vehicle{self.vehicle_id}.params", self.cfgs.sitl.system_ids[self.instance])
         stats = {
             "vehicle_id": self.vehicle_id,
             "ticks": self.ticks,
