@@ -19,6 +19,7 @@ from typing import Any, TextIO
 
 from ycable import output
 from ycable.config import CONFIG_DIR, Gains, VehicleParams, load_gains, load_vehicle
+from ycable.inspector import register_inspect
 from ycable.scenario import Scenario, load_scenario
 from ycable.sim import RunResult, Simulation
 
@@ -490,6 +491,7 @@ SUBCOMMANDS: list[Register] = [
     register_sitl,
     register_plant,
     register_flightstack,
+    register_inspect,
 ]
 
 
