@@ -7,10 +7,12 @@ STAMP := $(VENV)/.installed
 
 .PHONY: run test lint bench clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet defusedxml pyserial
+	$(PY) -m pip install --quiet --no-deps 'MAVProxy==1.8.75' pynmeagps
 	touch $(STAMP)
 
 run: $(STAMP)
