@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 from pathlib import Path
 
 from ycable.config import ConfigError
+from ycable.procmain import process_main
 from ycable.runconfig import PORTS_HELP
 
 
@@ -54,14 +54,8 @@ def run(args: argparse.Namespace) -> int:
     return 4 if stats["plant_fault"] else 0
 
 
-def _terminate(signum: int, frame: object) -> None:
-    """SIGTERM from the launcher: unwind normally so sockets and the Zenoh session close cleanly."""
-    raise SystemExit(128 + signum)
-
-
 def main(argv: list[str] | None = None) -> int:
-    signal.signal(signal.SIGTERM, _terminate)
-    return run(build_parser().parse_args(argv))
+    return process_main(build_parser, run, argv)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import math
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -18,6 +17,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from ycable import output
+from ycable.argtypes import positive_float
 from ycable.config import CONFIG_DIR, Gains, VehicleParams, load_gains, load_vehicle
 from ycable.inspector import register_inspect
 from ycable.scenario import Scenario, load_scenario
@@ -72,23 +72,12 @@ def user_input() -> Iterator[None]:
 # shared helpers
 
 
-def _positive_float(text: str) -> float:
-    """argparse type: a finite number > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
-
-
 def _epsilon_list(text: str) -> list[float]:
     """argparse type: comma-separated distinct epsilons, each > 0 (``0.5,1,2,5``)."""
     parts = [p.strip() for p in text.split(",") if p.strip()]
     if not parts:
         raise argparse.ArgumentTypeError("expected a comma-separated list such as 0.5,1,2,5")
-    values = [_positive_float(p) for p in parts]
+    values = [positive_float(p) for p in parts]
     if len({f"{v:g}" for v in values}) != len(values):
         raise argparse.ArgumentTypeError(f"epsilons must be distinct, got {text!r}")
     return values
@@ -169,7 +158,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     """Options shared by every command that runs the in-process simulation."""
     p.add_argument("scenario", metavar="SCENARIO", help="scenario name (scenario1) or path to a scenario TOML")
     p.add_argument("--no-ude", action="store_true", help="disable the UDE (the paper's 'no compensation')")
-    p.add_argument("--duration", type=_positive_float, metavar="S", help="override the scenario duration [s]")
+    p.add_argument("--duration", type=positive_float, metavar="S", help="override the scenario duration [s]")
     p.add_argument("--out", metavar="DIR", help="output folder (default: runs/<UTC timestamp>-<label>)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--json", action="store_true", help="print only JSON on stdout (progress goes to stderr)")
@@ -248,19 +237,24 @@ def cmd_sim(args: argparse.Namespace) -> int:
     progress = Progress(f"sim {setup.scenario.name}:")
     result = sim.run(progress=progress)
     progress.done(f"done, {result.data.shape[0]} samples")
+    report_run(result, out_dir, args, setup)
+    return EXIT_OK
+
+
+def report_run(result: RunResult, out_dir: Path, args: argparse.Namespace, setup: Setup) -> None:
+    """Write the run folder and print the summary (JSON alone with --json, else for a person)."""
     paths = output.write_run(result, out_dir, plots=not args.no_plots, walls=setup.scenario.walls)
     if args.json:
         print(output.dumps_json({**result.summary, "out_dir": str(out_dir)}))
         _eprint(f"outputs in {out_dir}")
     else:
         print(human_summary(result.summary, paths, result.data.shape[0], result.data.shape[1]))
-    return EXIT_OK
 
 
 def register_sim(sub: Any) -> None:
     p = sub.add_parser("sim", help="run one scenario in-process and write its run folder")
     _add_run_options(p)
-    p.add_argument("--epsilon", type=_positive_float, metavar="E", help="UDE parameter epsilon (T = epsilon T*)")
+    p.add_argument("--epsilon", type=positive_float, metavar="E", help="UDE parameter epsilon (T = epsilon T*)")
     p.set_defaults(func=cmd_sim)
 
 
@@ -445,22 +439,17 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     except SitlError as exc:
         _eprint(f"error: {exc}")
         return EXIT_RUNTIME_ERROR
-    paths = output.write_run(result, out_dir, plots=not args.no_plots, walls=setup.scenario.walls)
-    if args.json:
-        print(output.dumps_json({**result.summary, "out_dir": str(out_dir)}))
-        _eprint(f"outputs in {out_dir}")
-    else:
-        print(human_summary(result.summary, paths, result.data.shape[0], result.data.shape[1]))
-        print("  tlogs: " + ", ".join(result.summary.get("tlogs", [])) + "  (mavlogdump.py / MAVExplorer.py)")
+    report_run(result, out_dir, args, setup)
+    print("  tlogs: " + ", ".join(result.summary.get("tlogs", [])) + "  (mavlogdump.py / MAVExplorer.py)")
     return EXIT_OK
 
 
 def register_sitl(sub: Any) -> None:
     p = sub.add_parser("sitl", help="run a scenario as SITL: plant and two flight-stack processes (lockstep)")
     _add_run_options(p)
-    p.add_argument("--epsilon", type=_positive_float, metavar="E", help="UDE parameter epsilon (T = epsilon T*)")
+    p.add_argument("--epsilon", type=positive_float, metavar="E", help="UDE parameter epsilon (T = epsilon T*)")
     p.add_argument("--realtime", action="store_true", help="pace simulated time to the wall clock")
-    p.add_argument("--speed", type=_positive_float, metavar="X", help="real-time speed factor (with --realtime)")
+    p.add_argument("--speed", type=positive_float, metavar="X", help="real-time speed factor (with --realtime)")
     p.add_argument(
         "--free-ports", action="store_true",
         help="move the run to free ports instead of configs/sitl.toml's (4560+N, 7447+N, 14540)",

@@ -41,6 +41,8 @@ from typing import Any, TextIO
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from ycable.argtypes import positive_float
+
 DEFAULT_CONNECTION = "udpin:127.0.0.1:14550"
 LOST_AFTER_S = 5.0  # heartbeat silence after which a vehicle is LOST (QGroundControl, MAVProxy: 5 s)
 RATE_WINDOW_S = 5.0  # message rates count the arrivals of the last RATE_WINDOW_S
@@ -581,16 +583,6 @@ def _replay(
 # command line
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
-
-
 def _speed(text: str) -> float:
     try:
         value = float(text)
@@ -609,7 +601,7 @@ def build_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--once", action="store_true", help="print only the final state and exit (scripts, tests)")
     p.add_argument(
-        "--duration", type=_positive_float, metavar="S",
+        "--duration", type=positive_float, metavar="S",
         help=f"stop after S seconds (live: wall time, default none, {ONCE_LISTEN_S:g} with --once; "
         "replay: log time)",
     )  # fmt: skip
@@ -618,7 +610,7 @@ def build_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="tlog replay speed: 1 = as recorded, 0 (default) = as fast as possible",
     )  # fmt: skip
     p.add_argument(
-        "--refresh", type=_positive_float, default=DEFAULT_REFRESH_S, metavar="S",
+        "--refresh", type=positive_float, default=DEFAULT_REFRESH_S, metavar="S",
         help=f"seconds between redraws (default {DEFAULT_REFRESH_S:g})",
     )  # fmt: skip
     return p
