@@ -92,6 +92,9 @@ def test_a_ground_station_sees_both_vehicles_tunes_commands_and_releases_the_pay
                     "takeoff_v2": gcs.command(2, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0),
                     "unknown": gcs.command(1, UNKNOWN_COMMAND),
                     "disarm_in_flight": gcs.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0),
+                    "arm": gcs.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0),
+                    "takeoff": gcs.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5),
+                    "takeoff_bad": gcs.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, -3.0),
                     "release": gcs.command(1, mavlink.MAV_CMD_DO_GRIPPER, 1.0, 0.0),
                 }
                 # the plant confirms the release (STATUSTEXT relayed by the stacks); then the hook is open
@@ -101,6 +104,7 @@ def test_a_ground_station_sees_both_vehicles_tunes_commands_and_releases_the_pay
                 results["acks"] = acks
                 named = gcs.wait(lambda m: m.get_type() == "NAMED_VALUE_FLOAT" and m.name == "TENSION" and m.value == 0)
                 results["tension_after"] = named.value
+                results["land"] = gcs.command(1, mavlink.MAV_CMD_NAV_LAND)
             except BaseException as exc:  # reported by the test thread below
                 errors.append(exc)
 
@@ -129,9 +133,14 @@ def test_a_ground_station_sees_both_vehicles_tunes_commands_and_releases_the_pay
     assert acks["takeoff_v2"] == mavlink.MAV_RESULT_DENIED
     assert acks["unknown"] == mavlink.MAV_RESULT_UNSUPPORTED
     assert acks["disarm_in_flight"] == mavlink.MAV_RESULT_DENIED
+    assert acks["arm"] == mavlink.MAV_RESULT_ACCEPTED
+    assert acks["takeoff"] == mavlink.MAV_RESULT_ACCEPTED
+    assert acks["takeoff_bad"] == mavlink.MAV_RESULT_DENIED
     assert acks["release"] == mavlink.MAV_RESULT_ACCEPTED
     assert acks["release_again"] == mavlink.MAV_RESULT_DENIED
     assert results["tension_after"] == 0.0
+    assert results["land"] == mavlink.MAV_RESULT_ACCEPTED
+    assert res.col("ref_z_m").max() > -1.0  # the land command took the reference down from -1.5 m
     plant = json.loads((tmp_path / "plant_stats.json").read_text())
     t_rel = plant["payload_released_s"]
     assert t_rel is not None and t_rel < 50.0

@@ -121,6 +121,7 @@ class FlightStackProcess:
         self._started = False
         self._truth_values: dict[str, float] = {}
         self._payload_released = False
+        self._last_overrun_note_s = -math.inf
         self._events: list[tuple[int, str]] = []  # STATUSTEXTs raised off the main thread
         self.setpoints = {"accepted": 0, "rejected": 0}
         self.ticks = 0
@@ -246,6 +247,12 @@ class FlightStackProcess:
                     row += 1
                 if time.perf_counter() - t0 > period_s:
                     self.overruns += 1
+                    # only in real time does a slow tick matter; tell the ground station at most once a second
+                    if self.realtime and self.meas.t_s - self._last_overrun_note_s >= 1.0:
+                        self._last_overrun_note_s = self.meas.t_s
+                        self._events.append(
+                            (hil.mavlink.MAV_SEVERITY_WARNING, f"Loop overrun ({self.overruns} so far)")
+                        )
         np.save(self.out_dir / f"vehicle{self.vehicle_id}_rows.npy", rows[:row])
         self.params.save(self.out_dir / f"vehicle{self.vehicle_id}.params", self.cfgs.sitl.system_ids[self.instance])
         stats = {
