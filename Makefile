@@ -11,6 +11,7 @@ $(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
+	# MAVProxy for tests/test_mavproxy.py, without the vtk/opencv its map3d module pulls in
 	$(PY) -m pip install --quiet defusedxml pyserial
 	$(PY) -m pip install --quiet --no-deps 'MAVProxy==1.8.75' pynmeagps
 	touch $(STAMP)

@@ -13,6 +13,8 @@ import math
 import numpy as np
 from numba import njit
 
+from ycable import kinematics as kin
+
 PSI, X, Y, Z = 0, 1, 2, 3
 PHI, THETA = 0, 1
 
@@ -134,14 +136,8 @@ def command_conversion(
 
 @njit(cache=True)
 def euler_rates(euler: np.ndarray, omega_b: np.ndarray, out: np.ndarray) -> None:
-    """ZYX Euler-angle rates from body rates, (6)."""
-    sf, cf = math.sin(euler[0]), math.cos(euler[0])
-    ct = math.cos(euler[1])
-    tt = math.tan(euler[1])
-    p, q, r = omega_b[0], omega_b[1], omega_b[2]
-    out[0] = p + tt * (q * sf + r * cf)
-    out[1] = q * cf - r * sf
-    out[2] = (q * sf + r * cf) / ct
+    """ZYX Euler-angle rates from body rates, (6) (the plant integrates the same kinematics)."""
+    out[0], out[1], out[2] = kin.euler_rates(euler[0], euler[1], omega_b[0], omega_b[1], omega_b[2])
 
 
 @njit(cache=True)
@@ -300,10 +296,7 @@ def robust_input(
 @njit(cache=True)
 def body_to_ned(euler: np.ndarray, v_b: np.ndarray, out: np.ndarray) -> None:
     """out = R_B^I(euler) v_b with R of (4): a body-frame vector (e.g. V^B) in NED."""
-    cf, sf = math.cos(euler[0]), math.sin(euler[0])
-    ct, st = math.cos(euler[1]), math.sin(euler[1])
-    cp, sp = math.cos(euler[2]), math.sin(euler[2])
-    x, y, z = v_b[0], v_b[1], v_b[2]
-    out[0] = ct * cp * x + (sf * st * cp - sp * cf) * y + (cf * st * cp + sp * sf) * z
-    out[1] = ct * sp * x + (sf * st * sp + cp * cf) * y + (cf * st * sp - cp * sf) * z
-    out[2] = -st * x + ct * sf * y + ct * cf * z
+    R = np.empty((3, 3))
+    kin.rot_body_to_ned(euler[0], euler[1], euler[2], R)
+    for k in range(3):
+        out[k] = R[k, 0] * v_b[0] + R[k, 1] * v_b[1] + R[k, 2] * v_b[2]

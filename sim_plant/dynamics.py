@@ -27,6 +27,7 @@ import numpy as np
 from numba import njit
 
 from ycable.airframe import MOTOR_DIR_X, MOTOR_DIR_Y, MOTOR_SPIN_SIGN, MOTOR_YAW_SIGN
+from ycable.kinematics import euler_rates, rot_body_to_ned
 
 # --- state layout -------------------------------------------------------------------------------
 QUAD_STRIDE = 16
@@ -56,23 +57,6 @@ DIAG_SIZE = 25
 
 # --- rk4_steps status -----------------------------------------------------------------------------
 STATUS_OK, STATUS_NON_FINITE, STATUS_CABLE_LIMIT = 0, 1, 2
-
-
-@njit(cache=True)
-def rot_body_to_ned(phi: float, theta: float, psi: float, R: np.ndarray) -> None:
-    """R_B^I of (4) for ZYX Euler angles, written into R (3x3)."""
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
-    R[0, 0] = ct * cp
-    R[0, 1] = sf * st * cp - sp * cf
-    R[0, 2] = cf * st * cp + sp * sf
-    R[1, 0] = ct * sp
-    R[1, 1] = sf * st * sp + cp * cf
-    R[1, 2] = cf * st * sp - cp * sf
-    R[2, 0] = -st
-    R[2, 1] = ct * sf
-    R[2, 2] = ct * cf
 
 
 @njit(cache=True)
@@ -320,11 +304,7 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
             dy[o + VEL_B + 1] = ab1 + wv * p - u * rr
             dy[o + VEL_B + 2] = ab2 + u * q - v * p
         # Euler kinematics (6)
-        sf, cf = math.sin(phi), math.cos(phi)
-        ct, tt = math.cos(theta), math.tan(theta)
-        dy[o + EUL] = p + tt * (q * sf + rr * cf)
-        dy[o + EUL + 1] = q * cf - rr * sf
-        dy[o + EUL + 2] = (q * sf + rr * cf) / ct
+        dy[o + EUL], dy[o + EUL + 1], dy[o + EUL + 2] = euler_rates(phi, theta, p, q, rr)
         # rotor torques (quad-X) and gyroscopic term, (5)
         rotor_thrusts(y[o + ROTOR : o + ROTOR + 4], kf, thrust)
         tx = 0.0

@@ -21,9 +21,9 @@ import numpy as np
 
 from mavlink_bridge import hil
 from mavlink_bridge.hil import MavlinkStream
-from sim_plant import dynamics as dyn
 from sim_plant.plant import Plant, PlantFault
 from ycable.config import Gains, VehicleParams
+from ycable.kinematics import rot_body_to_ned
 from ycable.scenario import Scenario
 from ycable.sitl_config import SitlConfig
 
@@ -195,7 +195,7 @@ class PlantServer:
             i = link.index
             p.read_vehicle(i, pos, vel_ned, eul, om)
             R = self._rot
-            dyn.rot_body_to_ned(eul[0], eul[1], eul[2], R)
+            rot_body_to_ned(eul[0], eul[1], eul[2], R)
             specific = p.accel_ned(i).copy()
             specific[2] -= p.vehicle.gravity_m_s2
             np.dot(R.T, specific, out=acc_b)
