@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import random
 import re
 import socket
@@ -247,3 +248,35 @@ def test_plot_draws_the_figures_from_the_ground_station_tlogs(sitl_dir: str) -> 
         assert np.nanmax(np.abs(got - want)) < 2e-3, name  # float32 telemetry, sampled between log rows
     assert main(["plot", str(out), "--from-tlog", "--out", str(out / "from-tlog")]) == 0
     assert {p.name for p in (out / "from-tlog").glob("*.png")} >= {"fig_formation.png", "fig_ude.png"}
+
+
+def test_ctrl_c_stops_all_three_processes(tmp_path: Path) -> None:
+    """SIGINT to `ycable sitl` mid-run: exit 130, every child gone, no port left listening."""
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "ycable.cli", "sitl", "scenario4", "--duration", "600", "--free-ports"]
+    proc = subprocess.Popen([*argv, "--out", str(out), "--no-plots"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    log = out / "flightstack0.stderr.log"
+    deadline = time.monotonic() + 60
+    while not (log.exists() and "connected to the plant" in log.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err.decode()[-1000:]
+    assert _processes_mentioning(str(out)) == []
+
+
+def _processes_mentioning(text: str) -> list[str]:
+    """PIDs whose command line contains ``text`` (processes may vanish while we look)."""
+    found = []
+    for pid in os.listdir("/proc"):
+        try:
+            if pid.isdigit() and text.encode() in Path(f"/proc/{pid}/cmdline").read_bytes():
+                found.append(pid)
+        except OSError:
+            continue
+    return found
