@@ -201,7 +201,7 @@ def test_free_ports_are_distinct_and_bindable() -> None:
 
 
 def test_realtime_mode_paces_the_run_and_vehicle_1_follows_an_offboard_stream(tmp_path: Path) -> None:
-    """--realtime --speed 3: wall time ~ sim/3; SET_POSITION_TARGET_LOCAL_NED on the offboard port moves vehicle 1."""
+    """--realtime --speed 2: wall time ~ sim/2; SET_POSITION_TARGET_LOCAL_NED on the offboard port moves vehicle 1."""
     stop = threading.Event()
     target = (0.3, 0.0, -1.2)
 
@@ -220,10 +220,10 @@ def test_realtime_mode_paces_the_run_and_vehicle_1_follows_an_offboard_stream(tm
         threading.Thread(target=go, daemon=True).start()
 
     try:
-        res = run_sitl("scenario4", tmp_path, duration_s=6.0, realtime=True, speed=3.0, on_started=stream)
+        res = run_sitl("scenario4", tmp_path, duration_s=6.0, realtime=True, speed=2.0, on_started=stream)
     finally:
         stop.set()
-    assert res.summary["sim_wall_s"] == pytest.approx(2.0, rel=0.15)
+    assert res.summary["sim_wall_s"] == pytest.approx(3.0, rel=0.15)
     assert res.col("ref_x_m")[-1] == pytest.approx(target[0])
     assert res.col("ref_z_m")[-1] == pytest.approx(target[2])
     assert res.col("q1_x_m")[-1] > 0.2  # it flew there (and vehicle 2 followed through the guidance law)
