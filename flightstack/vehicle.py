@@ -120,6 +120,8 @@ class FlightStack:
     # ------------------------------------------------------------------------------------------
     def apply_gains(self, gains: Gains) -> None:
         """Load gains (at construction, or live: UDE integrals are rescaled so f_hat does not jump)."""
+        if (gains.attitude_hz, gains.position_hz) != (1.0 / self.dt_att_s, 1.0 / self.dt_pos_s):
+            raise ValueError("loop rates cannot change while the flight stack runs")
         ch = gains.channels
         self.gains = gains
         self.kp_xi = np.array([ch[c].kp for c in XI_CHANNELS])
