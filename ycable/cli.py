@@ -12,13 +12,13 @@ import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, TextIO
 
 from ycable import output
 from ycable.argtypes import positive_float
-from ycable.config import CONFIG_DIR, Gains, VehicleParams, load_gains, load_vehicle
+from ycable.config import CONFIG_DIR, ROTOR_MODELS, Gains, VehicleParams, load_gains, load_vehicle
 from ycable.inspector import register_inspect
 from ycable.scenario import Scenario, load_scenario
 from ycable.sim import RunResult, Simulation
@@ -230,7 +230,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
     with user_input():
         setup = load_setup(args)
         gains = setup.gains.with_epsilon(args.epsilon) if args.epsilon is not None else setup.gains
-        sim = Simulation(setup.scenario, setup.vehicle, gains, ude_enabled=not args.no_ude)
+        vehicle = setup.vehicle
+        if args.rotor is not None:  # the paper's idealised actuators, or the lagged, saturating ones
+            vehicle = replace(vehicle, rotor=replace(vehicle.rotor, model=args.rotor))
+        sim = Simulation(setup.scenario, vehicle, gains, ude_enabled=not args.no_ude)
     if args.no_ude and args.epsilon is not None:
         _eprint("note: --epsilon has no effect with --no-ude")
     out_dir = prepare_out_dir(args.out, _run_label(setup.scenario, args.epsilon, not args.no_ude))
@@ -255,6 +258,7 @@ def register_sim(sub: Any) -> None:
     p = sub.add_parser("sim", help="run one scenario in-process and write its run folder")
     _add_run_options(p)
     p.add_argument("--epsilon", type=positive_float, metavar="E", help="UDE parameter epsilon (T = epsilon T*)")
+    p.add_argument("--rotor", choices=ROTOR_MODELS, help="override vehicle.toml's rotor model")
     p.set_defaults(func=cmd_sim)
 
 
