@@ -114,7 +114,7 @@ def test_a_ground_station_sees_both_vehicles_tunes_commands_and_releases_the_pay
 
     threads: list[threading.Thread] = []
     # real time at 4x: a ground-station conversation takes wall-clock time, lockstep alone would outrun it
-    res = run_sitl("scenario4", tmp_path, duration_s=60.0, realtime=True, speed=4.0, on_started=ground_station)
+    res = run_sitl("scenario4", tmp_path, duration_s=40.0, realtime=True, speed=4.0, on_started=ground_station)
     threads[0].join(1.0)
     assert not errors, errors
     assert not threads[0].is_alive(), f"the ground station did not finish: {sorted(results)}"
