@@ -36,7 +36,9 @@ PX4 semantics mirrored (see the PX4 user guide, "Offboard Mode", and commander's
 Control laws are the project's own (:mod:`flightstack.laws`): the attitude loop is
 ``attitude_step`` (command filter, PD + UDE, mixer) exactly as ``FlightStack._attitude_tick`` calls
 it; the hold loop is ``tracking_term`` + ``robust_input`` (PD + UDE on position and yaw) +
-``command_conversion``, i.e. the paper's single-vehicle law with a constant reference.
+``command_conversion``, i.e. the paper's single-vehicle law with a constant reference. The position
+UDE keeps estimating during OFFBOARD (from the acceleration the offboard thrust and attitude imply),
+so a failsafe Hold starts already compensating the cable pull.
 
 Addressing: like PX4's onboard UDP link, messages go to ``remote`` until a message arrives, then to
 the address of the last sender. Robustness: garbage, truncated datagrams, unknown ids, messages for
@@ -335,6 +337,7 @@ class Px4Vehicle:
             u_psi = self.kp_xi[0] * e_psi - self.kd_xi[0] * self.xi_dot[0]
             self.conv[0] = self.sp_thrust * self.max_thrust_n
             self.conv[1], self.conv[2] = phi_d, theta_d
+            self._track_disturbance(float(self.conv[0]), u_psi)
         else:
             laws.tracking_term(
                 self._zero4, self.hold_xi, self._zero4, self.xi, self.xi_dot, self.kp_xi, self.kd_xi, self.u_t
@@ -359,6 +362,26 @@ class Px4Vehicle:
             self.stats["nan_rejects"] += 1
         return self.motors.copy()
 
+    def _track_disturbance(self, thrust_n: float, u_psi: float) -> None:
+        """Keep the position UDE running while OFFBOARD flies, so Hold starts with f_hat (the cable pull).
+
+        The acceleration the offboard thrust and the measured attitude imply is ``command_conversion``
+        inverted (the same linearised (55)-(58)); integrating it plus f_hat makes (54) filter
+        xi'' - u_applied, exactly as in Hold, so the estimate is continuous across the switch (PX4
+        likewise keeps its velocity integrator and hover-thrust estimate across mode changes).
+        """
+        laws.ude_estimate(self.xi_dot, self.ude_xi_rate0, self.ude_xi_int, self.t_xi, self.f_hat_xi)
+        phi, theta, psi = float(self.euler[0]), float(self.euler[1]), float(self.euler[2])
+        a_fwd = -theta * thrust_n * math.cos(phi) / self.mass  # along the yaw heading
+        a_lat = -phi * thrust_n / self.mass
+        sp, cp = math.sin(psi), math.cos(psi)
+        self.u_t[0] = u_psi
+        self.u_t[1] = a_fwd * cp + a_lat * sp
+        self.u_t[2] = a_fwd * sp - a_lat * cp
+        self.u_t[3] = self.g - thrust_n * math.cos(phi) * math.cos(theta) / self.mass
+        for k in range(4):
+            self.ude_xi_int[k] += (self.u_t[k] + self.f_hat_xi[k]) * self.dt_s
+
     def statustext(self, severity: int, text: str) -> None:
         """Send a STATUSTEXT (truncated to 50 characters)."""
         raw = text.encode("ascii", "replace")[:STATUSTEXT_LEN]
@@ -382,8 +405,10 @@ class Px4Vehicle:
         self.custom_mode = custom_mode
 
     def _start_hold(self) -> None:
-        """Capture the position and yaw to hold and restart the position UDE (bumpless from rest)."""
+        """Capture the position and yaw to hold (PX4 AUTO.LOITER: hold where the switch happened)."""
         self.hold_xi[:] = self.xi
+
+    def _reset_position_ude(self) -> None:
         self.ude_xi_rate0[:] = self.xi_dot
         self.ude_xi_int[:] = 0.0
         self.f_hat_xi[:] = 0.0
@@ -413,6 +438,7 @@ class Px4Vehicle:
             if not self.armed:
                 self.armed = True
                 self._reset_attitude_loop()
+                self._reset_position_ude()
                 self._start_hold()
             return mavlink.MAV_RESULT_ACCEPTED
         if p[0] == 0.0:
@@ -570,9 +596,7 @@ class Px4Vehicle:
                 result = mavlink.MAV_RESULT_FAILED
         if result != mavlink.MAV_RESULT_ACCEPTED:
             self.stats["rejected_commands"] += 1
-        ack = mavlink.MAVLink_command_ack_message(
-            int(m.command), result, 0, 0, m.get_srcSystem(), m.get_srcComponent()
-        )
+        ack = mavlink.MAVLink_command_ack_message(int(m.command), result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
         self._send(ack, addr)
         self._reply_to = None
 

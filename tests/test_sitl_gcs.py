@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -17,6 +18,7 @@ from ycable.config import load_gains
 from ycable.sitl import SitlRun, run_sitl
 
 WAIT_S = 20.0
+RCVBUF_BYTES = 8 * 1024 * 1024
 UNKNOWN_COMMAND = 31337
 
 
@@ -25,6 +27,9 @@ class Gcs:
 
     def __init__(self, port: int) -> None:
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+        # both vehicles stream ~1600 datagrams/s at 4x real time: a ground station needs a deep receive
+        # buffer, or a one-shot STATUSTEXT can be dropped by the kernel while this thread waits for the GIL
+        self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
         self.addr: dict[int, tuple[str, int]] = {}
         self.backlog: list[mavlink.MAVLink_message] = []  # received, not yet matched (answers may come in any order)
 
@@ -86,22 +91,24 @@ def test_a_ground_station_sees_both_vehicles_tunes_commands_and_releases_the_pay
                 why = gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and "X_ALPHA" in m.text)
                 results["param_set"] = (ok.param_value, bad.param_value, why.text)
                 # commands, each with its ACK
-                acks = {
-                    "hold": gcs.command(1, mavlink.MAV_CMD_NAV_LOITER_UNLIM),
-                    "yaw": gcs.command(1, mavlink.MAV_CMD_CONDITION_YAW, 0.0, 10.0, 1.0, 0.0),
-                    "takeoff_v2": gcs.command(2, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0),
-                    "unknown": gcs.command(1, UNKNOWN_COMMAND),
-                    "disarm_in_flight": gcs.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0),
-                    "arm": gcs.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0),
-                    "takeoff": gcs.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5),
-                    "takeoff_bad": gcs.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, -3.0),
-                    "release": gcs.command(1, mavlink.MAV_CMD_DO_GRIPPER, 1.0, 0.0),
-                }
+                acks: dict[str, int] = {}
+                results["acks"] = acks  # filled in as the answers come (a hang shows which one)
+                for name, sysid, cmd, params in (
+                    ("hold", 1, mavlink.MAV_CMD_NAV_LOITER_UNLIM, ()),
+                    ("yaw", 1, mavlink.MAV_CMD_CONDITION_YAW, (0.0, 10.0, 1.0, 0.0)),
+                    ("takeoff_v2", 2, mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, 2.0)),
+                    ("unknown", 1, UNKNOWN_COMMAND, ()),
+                    ("disarm_in_flight", 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,)),
+                    ("arm", 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,)),
+                    ("takeoff", 1, mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, 1.5)),
+                    ("takeoff_bad", 1, mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, -3.0)),
+                    ("release", 1, mavlink.MAV_CMD_DO_GRIPPER, (1.0, 0.0)),
+                ):
+                    acks[name] = gcs.command(sysid, cmd, *params)
                 # the plant confirms the release (STATUSTEXT relayed by the stacks); then the hook is open
                 gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and "released" in m.text)
                 time.sleep(0.1)
                 acks["release_again"] = gcs.command(2, mavlink.MAV_CMD_DO_GRIPPER, 1.0, 0.0)
-                results["acks"] = acks
                 named = gcs.wait(lambda m: m.get_type() == "NAMED_VALUE_FLOAT" and m.name == "TENSION" and m.value == 0)
                 results["tension_after"] = named.value
                 results["land"] = gcs.command(1, mavlink.MAV_CMD_NAV_LAND)
@@ -117,7 +124,8 @@ def test_a_ground_station_sees_both_vehicles_tunes_commands_and_releases_the_pay
     res = run_sitl("scenario4", tmp_path, duration_s=40.0, realtime=True, speed=4.0, on_started=ground_station)
     threads[0].join(1.0)
     assert not errors, errors
-    assert not threads[0].is_alive(), f"the ground station did not finish: {sorted(results)}"
+    logs = "".join((tmp_path / f).read_text()[-800:] for f in ("plant.stderr.log", "flightstack0.stderr.log"))
+    assert not threads[0].is_alive(), f"the ground station did not finish: {results.get('acks')}\n{logs}"
     beats = results["heartbeats"]
     assert set(beats) == {1, 2}
     for hb in beats.values():
