@@ -20,6 +20,8 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from mavlink_bridge.tlog import TlogWriter
+from ycable import kinematics as kin
+from ycable.kinematics import quat_from_euler
 
 log = logging.getLogger(__name__)
 
@@ -33,27 +35,9 @@ GRIPPER_RELEASE = 0.0  # MAV_CMD_DO_GRIPPER param2: 0 release, 1 grab
 RELEASED_NAME = "RELEASED"  # NAMED_VALUE_FLOAT from the plant: 1 once the release hook has opened
 
 
-def quat_from_euler(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
-    """ZYX Euler angles -> unit quaternion (w, x, y, z), body to NED."""
-    cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
-    cp, sp = math.cos(0.5 * theta), math.sin(0.5 * theta)
-    cy, sy = math.cos(0.5 * psi), math.sin(0.5 * psi)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
-
-
 def euler_from_quat(q: tuple[float, float, float, float] | list[float], out: np.ndarray) -> None:
     """Unit quaternion (w, x, y, z) -> ZYX Euler angles phi, theta, psi into ``out``."""
-    w, x, y, z = (float(v) for v in q)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    out[0] = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    out[1] = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    out[2] = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    out[0], out[1], out[2] = kin.euler_from_quat(*(float(v) for v in q))
 
 
 class MavlinkStream:

@@ -61,6 +61,7 @@ from flightstack.vehicle import _zoh
 from sim_plant.plant import Plant
 from ycable.airframe import allocation_matrix
 from ycable.config import ETA_CHANNELS, XI_CHANNELS, Gains, VehicleParams
+from ycable.kinematics import euler_from_quat, quat_from_euler
 
 log = logging.getLogger(__name__)
 
@@ -124,29 +125,6 @@ MS_PER_S = 1e3
 US_PER_S = 1e6
 TIME_EPS_S = 1e-9
 COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
-
-
-def euler_from_quat(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
-    """Unit quaternion (w, x, y, z), body to NED -> ZYX Euler angles (phi, theta, psi)."""
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    phi = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    theta = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    psi = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return phi, theta, psi
-
-
-def quat_from_euler(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
-    """ZYX Euler angles -> unit quaternion (w, x, y, z), body to NED."""
-    cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
-    cp, sp = math.cos(0.5 * theta), math.sin(0.5 * theta)
-    cy, sy = math.cos(0.5 * psi), math.sin(0.5 * psi)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
 
 
 class Px4Vehicle:

@@ -35,3 +35,26 @@ def euler_rates(phi: float, theta: float, p: float, q: float, r: float) -> tuple
     sf, cf = math.sin(phi), math.cos(phi)
     ct, tt = math.cos(theta), math.tan(theta)
     return p + tt * (q * sf + r * cf), q * cf - r * sf, (q * sf + r * cf) / ct
+
+
+def quat_from_euler(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
+    """ZYX Euler angles -> unit quaternion (w, x, y, z), body to NED (MAVLink's order)."""
+    cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
+    cp, sp = math.cos(0.5 * theta), math.sin(0.5 * theta)
+    cy, sy = math.cos(0.5 * psi), math.sin(0.5 * psi)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def euler_from_quat(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """Quaternion (w, x, y, z), body to NED, normalised here -> ZYX Euler angles (phi, theta, psi)."""
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    phi = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    theta = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    psi = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return phi, theta, psi
