@@ -15,6 +15,12 @@ import numpy as np
 
 from flightstack.laws import all_finite
 
+# PeerPacket.status bits: what an offboard controller (``ycable offboard``) tells its peer
+STATUS_TELEMETRY_OK = 1  # its vehicle's telemetry is fresh and at rate
+STATUS_ARMED = 2  # its vehicle reports armed
+STATUS_ENGAGED = 4  # its vehicle is in OFFBOARD (GUIDED_NOGPS) following this controller
+STATUS_HANDED_BACK = 8  # it gave its vehicle back to the autopilot's hold: the formation must stop
+
 
 @dataclass
 class PeerPacket:
@@ -27,6 +33,7 @@ class PeerPacket:
     xi_dot: np.ndarray = field(default_factory=lambda: np.zeros(4))
     u_t: np.ndarray = field(default_factory=lambda: np.zeros(4))  # tracking term u_it (42)/(44)
     formation_size: np.ndarray = field(default_factory=lambda: np.zeros(3))  # L_d, L_d', L_d''
+    status: int = 0  # STATUS_* bits of an offboard controller (0 from the SITL and in-process stacks)
 
     def copy_from(self, other: PeerPacket) -> None:
         """Copy into this preallocated packet (no allocation)."""
@@ -37,6 +44,7 @@ class PeerPacket:
         self.xi_dot[:] = other.xi_dot
         self.u_t[:] = other.u_t
         self.formation_size[:] = other.formation_size
+        self.status = other.status
 
     def is_valid(self) -> bool:
         """Finite numbers and a known sender: a packet that fails is never used."""

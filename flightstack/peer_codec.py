@@ -3,7 +3,7 @@
 Any byte transport (Zenoh in SITL and flight) carries exactly what the in-process bus carries: every
 number goes as float64, so a packet decodes bit for bit to the one that was encoded.
 
-Layout, little-endian, no padding, ``PACKET_SIZE`` = 140 bytes::
+Layout, little-endian, no padding, ``PACKET_SIZE`` = 141 bytes (version 2 added ``status``)::
 
     offset  size  type     field
     0       2     bytes    magic b"YC"
@@ -15,6 +15,7 @@ Layout, little-endian, no padding, ``PACKET_SIZE`` = 140 bytes::
     52      32    4 x f64  xi_dot
     84      32    4 x f64  u_t (tracking term)
     116     24    3 x f64  formation_size = [L_d, L_d', L_d'']
+    140     1     u8       status (``flightstack.peer.STATUS_*`` bits)
 
 :func:`decode` checks, in this order, and raises :class:`PacketError` with ``reason``:
 ``"truncated"`` (shorter than the header or than ``PACKET_SIZE``), ``"bad_magic"``, ``"version"``,
@@ -32,10 +33,10 @@ import struct
 from flightstack.peer import PeerPacket
 
 MAGIC = b"YC"
-VERSION = 1
+VERSION = 2
 _HEADER = struct.Struct("<2sB")  # magic, version: readable whatever the rest of the packet is
-_PACKET = struct.Struct("<2sBBqd15d")
-PACKET_SIZE = _PACKET.size  # 140
+_PACKET = struct.Struct("<2sBBqd15dB")
+PACKET_SIZE = _PACKET.size  # 141
 _N_FLOATS = 16  # t_s and the 15 array entries
 _FIRST_FLOAT = 4  # index of t_s in the unpacked tuple
 
@@ -56,7 +57,7 @@ def encode(packet: PeerPacket) -> bytes:
     return _PACKET.pack(
         MAGIC, VERSION, packet.vehicle_id, packet.seq, packet.t_s,
         xi[0], xi[1], xi[2], xi[3], xd[0], xd[1], xd[2], xd[3],
-        ut[0], ut[1], ut[2], ut[3], fs[0], fs[1], fs[2],
+        ut[0], ut[1], ut[2], ut[3], fs[0], fs[1], fs[2], packet.status,
     )  # fmt: skip
 
 
@@ -95,4 +96,5 @@ def decode(data: bytes | bytearray | memoryview, out: PeerPacket | None = None) 
     xd[0], xd[1], xd[2], xd[3] = v[9], v[10], v[11], v[12]
     ut[0], ut[1], ut[2], ut[3] = v[13], v[14], v[15], v[16]
     fs[0], fs[1], fs[2] = v[17], v[18], v[19]
+    out.status = v[20]
     return out

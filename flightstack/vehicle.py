@@ -35,7 +35,7 @@ class Measurements:
     omega_b_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
-def _zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation of x' = a x + b u."""
     n, m = a.shape[0], b.shape[1]
     big = np.zeros((n + m, n + m))
@@ -143,10 +143,10 @@ class FlightStack:
         self.max_tilt = gains.max_tilt_rad
         w, z = gains.att_ref_freq_rad_s, gains.att_ref_damping
         self.filt_w2, self.filt_2zw = w * w, 2.0 * z * w
-        ad, bd = _zoh(np.array([[0.0, 1.0], [-w * w, -2 * z * w]]), np.array([[0.0], [w * w]]), self.dt_att_s)
+        ad, bd = zoh(np.array([[0.0, 1.0], [-w * w, -2 * z * w]]), np.array([[0.0], [w * w]]), self.dt_att_s)
         self.filt_ad, self.filt_bd = ad, bd[:, 0].copy()
         l1, l2 = gains.observer_l1, gains.observer_l2
-        self.lso_ad, self.lso_bd = _zoh(
+        self.lso_ad, self.lso_bd = zoh(
             np.array([[-l1, 1.0], [-l2, 0.0]]), np.array([[l1, 0.0], [l2, 1.0]]), self.dt_pos_s
         )
 
@@ -189,6 +189,21 @@ class FlightStack:
         self._attitude_tick()
         self.tick += 1
         return self.motors
+
+    def position_step(self, meas: Measurements) -> bool:
+        """One position tick without the attitude loop, for an autopilot that flies attitude itself.
+
+        ``ycable offboard`` calls this at ``position_hz``: guidance, UDE and command conversion
+        (55)-(58) leave the attitude setpoint in ``conv`` (F [N], phi_d, theta_d) and the yaw
+        reference in ``xi_d[0]``. Returns False (state untouched) for a non-finite measurement.
+        """
+        if not (math.isfinite(meas.t_s) and self._read(meas)):
+            self.nan_rejects += 1
+            log.error("vehicle %d: non-finite measurement rejected at t=%.3f s", self.vehicle_id, meas.t_s)
+            return False
+        self._position_tick(self.tick, meas.t_s)
+        self.tick += 1
+        return True
 
     # ------------------------------------------------------------------------------------------
     def _read(self, meas: Measurements) -> bool:

@@ -9,7 +9,8 @@ from pathlib import Path
 
 from ycable.config import ConfigError
 from ycable.procmain import process_main
-from ycable.runconfig import PORTS_HELP
+from ycable.runconfig import PORTS_HELP, RunConfigs
+from ycable.sitl_config import SitlConfig
 
 
 def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -21,6 +22,11 @@ def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.Argument
     ap.add_argument("--realtime", action="store_true", help="pace simulated time to the wall clock")
     ap.add_argument("--speed", type=float, default=1.0, help="real-time speed factor (with --realtime)")
     ap.add_argument("--config-dir", type=Path, default=None)
+    ap.add_argument("--vehicle-mode", action="store_true",
+                    help="each quadrotor is a PX4-like vehicle on its MAVLink offboard port (udp 14580+N -> 14540+N); "
+                    "runs paced to the wall clock (times --speed) until stopped or --duration")
+    ap.add_argument("--com-of-loss-t", type=float, default=1.0,
+                    help="vehicle mode: PX4 COM_OF_LOSS_T, offboard loss -> Hold after this many seconds")
     return ap
 
 
@@ -41,6 +47,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.vehicle_mode:
+        return _run_vehicle_mode(args, cfg, sitl)
     server = PlantServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, args.realtime, args.speed)
     try:
         stats = server.run()
@@ -49,6 +57,24 @@ def run(args: argparse.Namespace) -> int:
         return 3
     except KeyboardInterrupt:
         return 130
+    finally:
+        server.close()
+    return 4 if stats["plant_fault"] else 0
+
+
+def _run_vehicle_mode(args: argparse.Namespace, cfg: RunConfigs, sitl: SitlConfig) -> int:
+    from sim_plant.vehicle_mode import VehicleModeServer
+
+    try:
+        server = VehicleModeServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, speed=args.speed,
+                                   com_of_loss_t_s=args.com_of_loss_t, max_duration_s=args.duration)  # fmt: skip
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        stats = server.run()
+    except KeyboardInterrupt:
+        return 0  # Ctrl-C is how a vehicle-mode run ends; rows and stats are written
     finally:
         server.close()
     return 4 if stats["plant_fault"] else 0

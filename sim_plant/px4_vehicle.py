@@ -57,7 +57,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack import laws
-from flightstack.vehicle import _zoh
+from flightstack.vehicle import zoh
 from sim_plant.plant import Plant
 from ycable.airframe import allocation_matrix
 from ycable.config import ETA_CHANNELS, XI_CHANNELS, Gains, VehicleParams
@@ -190,6 +190,8 @@ class Px4Vehicle:
             mavlink.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
         }
         self._commands: dict[int, Callable[[list[float]], int]] = {
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
@@ -223,7 +225,7 @@ class Px4Vehicle:
         self.max_tilt = gains.max_tilt_rad
         w, z = gains.att_ref_freq_rad_s, gains.att_ref_damping
         self.filt_w2, self.filt_2zw = w * w, 2.0 * z * w
-        ad, bd = _zoh(np.array([[0.0, 1.0], [-w * w, -2 * z * w]]), np.array([[0.0], [w * w]]), self.dt_s)
+        ad, bd = zoh(np.array([[0.0, 1.0], [-w * w, -2 * z * w]]), np.array([[0.0], [w * w]]), self.dt_s)
         self.filt_ad, self.filt_bd = ad, bd[:, 0].copy()
 
         # --- controller: state ---
@@ -255,6 +257,7 @@ class Px4Vehicle:
         self._zero4 = np.zeros(4)
         self._eta_d = np.zeros(2)
         self._measured = self._measure()
+        self.home_ned_m = self.pos.copy()  # PX4 sets home where it armed; the plant starts in hover here
 
     # --- public API ---------------------------------------------------------------------------------
     @property
@@ -635,6 +638,16 @@ class Px4Vehicle:
     def _sys_status(self) -> mavlink.MAVLink_sys_status_message:
         bad = self.stats["bad_data"] + self.stats["parse_errors"] + self.stats["rejected_setpoints"]
         return mavlink.MAVLink_sys_status_message(0, 0, 0, 0, UINT16_MAX, -1, -1, 0, min(bad, UINT16_MAX), 0, 0, 0, 0)
+
+    def _home_position(self) -> mavlink.MAVLink_home_position_message:
+        """Home: the start position in the local frame (no GPS: latitude/longitude 0, as PX4 with mocap)."""
+        x, y, z = map(float, self.home_ned_m)
+        return mavlink.MAVLink_home_position_message(0, 0, 0, x, y, z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                                     int(self.now_s * US_PER_S))  # fmt: skip
+
+    def _extended_sys_state(self) -> mavlink.MAVLink_extended_sys_state_message:
+        landed = mavlink.MAV_LANDED_STATE_IN_AIR if self.armed else mavlink.MAV_LANDED_STATE_ON_GROUND
+        return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_MC, landed)
 
     def _autopilot_version(self) -> mavlink.MAVLink_autopilot_version_message:
         zero = [0] * HASH_LEN

@@ -25,6 +25,7 @@ def packets(draw: st.DrawFn) -> PeerPacket:
         vehicle_id=draw(st.sampled_from((1, 2))),
         seq=draw(st.integers(-(2**63), 2**63 - 1)),
         t_s=draw(finite),
+        status=draw(st.integers(0, 255)),
         **{
             name: np.array(draw(st.lists(finite, min_size=n, max_size=n)))
             for name, n in zip(FIELDS, SIZES, strict=True)
@@ -47,7 +48,7 @@ def reason_of(data: bytes) -> str:
 
 
 def assert_same(a: PeerPacket, b: PeerPacket) -> None:
-    assert (a.vehicle_id, a.seq) == (b.vehicle_id, b.seq)
+    assert (a.vehicle_id, a.seq, a.status) == (b.vehicle_id, b.seq, b.status)
     assert a.t_s == b.t_s
     for name in FIELDS:
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
@@ -64,9 +65,11 @@ def test_round_trip_is_exact(p: PeerPacket) -> None:
 
 def test_layout_matches_the_docstring() -> None:
     p = sample_packet(vid=2, seq=-1)
+    p.status = 0b1101
     data = encode(p)
-    assert PACKET_SIZE == 140
-    assert data[:2] == MAGIC and data[2] == VERSION == 1 and data[3] == 2
+    assert PACKET_SIZE == 141
+    assert data[:2] == MAGIC and data[2] == VERSION == 2 and data[3] == 2
+    assert data[140] == 0b1101
     assert struct.unpack_from("<q", data, 4)[0] == -1
     assert struct.unpack_from("<d", data, 12)[0] == p.t_s
     offsets = (20, 52, 84, 116)
@@ -96,7 +99,7 @@ def test_bad_magic_is_rejected(magic: bytes) -> None:
     assert reason_of(magic + encode(sample_packet())[2:]) == "bad_magic"
 
 
-@pytest.mark.parametrize("version", [0, 2, 255])
+@pytest.mark.parametrize("version", [0, 1, 3, 255])
 def test_wrong_version_is_rejected(version: int) -> None:
     data = bytearray(encode(sample_packet()))
     data[2] = version

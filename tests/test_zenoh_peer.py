@@ -23,7 +23,7 @@ import pytest
 import zenoh
 
 from flightstack.peer import PeerPacket
-from flightstack.peer_codec import PACKET_SIZE, PacketError, decode, encode
+from flightstack.peer_codec import PACKET_SIZE, VERSION, PacketError, decode, encode
 from ycable.zenoh_peer import ZenohConfig, ZenohPeerLink, key_alive, key_state, peer_endpoints
 
 
@@ -187,7 +187,7 @@ def test_garbage_from_a_third_session_is_rejected_and_counted() -> None:
                 out += [(good[:n], "rejected_truncated") for n in (3, 4, 70, PACKET_SIZE - 1)]
                 out.append((good + b"\0", "rejected_length"))
                 out.append((b"XY" + good[2:], "rejected_bad_magic"))
-                out.append((good[:2] + bytes([2]) + good[3:], "rejected_version"))
+                out.append((good[:2] + bytes([VERSION + 1]) + good[3:], "rejected_version"))
                 out.append((good[:3] + bytes([0]) + good[4:], "rejected_vehicle_id"))
                 wrong = packet(1, k + 1)  # claims to be vehicle 1 on vehicle 2's key
                 out.append((encode(wrong), "wrong_sender"))

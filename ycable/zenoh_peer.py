@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -165,6 +166,7 @@ class ZenohPeerLink:
         self._scratch = PeerPacket()  # decode target; swapped into the ring when accepted
         self._out = PeerPacket()  # what receive returns, reused every call
         self._last_seq: int | None = None  # highest accepted seq since start or the last peer loss
+        self._last_rx_s = -math.inf  # time.monotonic() of the last accepted packet
         self._fresh = False  # next accepted packet comes from a (re)started peer: forget the old ring
         self._counters = dict.fromkeys(_COUNTERS, 0)
         self._peer_alive = False
@@ -229,6 +231,21 @@ class ZenohPeerLink:
             self._out.copy_from(self._ring[idx])
         return self._out
 
+    def latest(self) -> tuple[PeerPacket | None, float]:
+        """The newest accepted packet (a link-owned copy, as ``receive``) and its age in wall seconds.
+
+        For a peer on its own clock (``ycable offboard``): no tick rule, the caller judges the age.
+        (None, inf) before the first packet and after the peer was lost.
+        """
+        with self._cond:
+            if self._last_seq is None or self._fresh:
+                return None, math.inf
+            idx = self._last_seq % RING_SIZE
+            if self._ring_seq[idx] != self._last_seq:
+                return None, math.inf
+            self._out.copy_from(self._ring[idx])
+            return self._out, time.monotonic() - self._last_rx_s
+
     # -- liveliness and status ---------------------------------------------------------------------
     @property
     def peer_alive(self) -> bool:
@@ -278,6 +295,7 @@ class ZenohPeerLink:
                 self._scratch, self._ring[idx] = self._ring[idx], p  # swap, no copy
                 self._ring_seq[idx] = p.seq
                 self._last_seq = p.seq
+                self._last_rx_s = time.monotonic()
                 c["accepted"] += 1
                 self._cond.notify_all()
         except Exception:  # never let an exception escape into zenoh's thread

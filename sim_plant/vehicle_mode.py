@@ -1,0 +1,154 @@
+"""Vehicle mode of the plant process: the physics with two PX4-like vehicles on MAVLink offboard ports.
+
+Each simulated quadrotor is a :class:`~sim_plant.px4_vehicle.Px4Vehicle` on its own UDP socket (PX4
+SITL's ports: it listens on ``api_local_base_port + N`` and sends to ``api_remote_base_port + N``,
+where an offboard client such as ``ycable offboard`` or MAVSDK listens). The loop runs at the
+attitude rate, paced to the wall clock times ``speed``: per tick each vehicle drains its MAVLink and
+sends due telemetry, its onboard controller gives motor commands, the payload physics steps. The
+physics is the same :class:`~sim_plant.plant.Plant` as in SITL.
+
+The plant has no ground. Until both vehicles are armed it holds its initial hover state ("on the
+stand": telemetry flows, time advances, nothing moves); from then on it integrates. The clock that
+stamps telemetry (``time_boot_ms``) and the log rows is the vehicles' boot time, which includes the
+time on the stand. An offboard client is not in lockstep with this loop (a real vehicle is not either),
+so a run through this path is repeatable in its figures but not bit for bit.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sim_plant.plant import Plant, PlantFault
+from sim_plant.px4_vehicle import Px4Vehicle
+from ycable.config import Gains, VehicleParams
+from ycable.scenario import Scenario
+from ycable.sitl_config import SitlConfig
+
+log = logging.getLogger("sim_plant")
+
+ROWS_CHUNK = 4096  # log rows are allocated in chunks: the run's length is not known in advance
+LATE_WARN_S = 0.5  # a loop this far behind the wall clock is reported once per occurrence
+
+
+class VehicleModeServer:
+    """Runs a scenario's physics behind two PX4-like MAVLink vehicles until stopped."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        vehicle: VehicleParams,
+        gains: Gains,
+        sitl: SitlConfig,
+        out_dir: Path,
+        speed: float = 1.0,
+        com_of_loss_t_s: float = 1.0,
+        max_duration_s: float | None = None,
+    ) -> None:
+        if not (math.isfinite(speed) and speed > 0):
+            raise ValueError(f"speed must be > 0, got {speed}")
+        self.scenario = scenario
+        self.out_dir = out_dir
+        self.speed = float(speed)
+        self.max_duration_s = max_duration_s
+        self.dt_s = 1.0 / gains.attitude_hz
+        ratio = scenario.plant_rate_hz / gains.attitude_hz
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError("plant rate must be a multiple of the attitude rate")
+        self.substeps = int(round(ratio))
+        self.log_every = max(1, int(round(gains.attitude_hz / scenario.log_rate_hz)))
+        self.plant = Plant(vehicle, scenario.pos1_ned_m, scenario.pos2_ned_m, scenario.plant_rate_hz)
+        host = sitl.hil_host
+        self.vehicles: list[Px4Vehicle] = []
+        try:
+            for i in (0, 1):
+                self.vehicles.append(
+                    Px4Vehicle(self.plant, i, sitl.system_ids[i], vehicle, gains,
+                               bind=(host, sitl.api_local_ports[i]), remote=(host, sitl.api_remote_ports[i]),
+                               com_of_loss_t_s=com_of_loss_t_s)  # fmt: skip
+                )
+                log.info("vehicle %d: PX4 offboard port udp:%s:%d -> %s:%d", i + 1,
+                         *self.vehicles[-1].address, host, sitl.api_remote_ports[i])  # fmt: skip
+        except OSError:
+            self.close()
+            raise
+        self.fault: str | None = None
+        self.t_boot_s = 0.0
+        self.physics_start_s: float | None = None
+        self.late_events = 0
+
+    def run(self) -> dict[str, object]:
+        """Loop until SIGTERM/SIGINT, a plant fault or ``max_duration_s``; writes rows and stats."""
+        from ycable.sim import PLANT_ROW, plant_row  # the log-row layout shared with the other harnesses
+
+        rows = np.full((ROWS_CHUNK, PLANT_ROW), np.nan)
+        n_rows = 0
+        wall0 = time.perf_counter()
+        k = 0
+        late = False
+        try:
+            while self.max_duration_s is None or self.t_boot_s < self.max_duration_s:
+                t = self.t_boot_s
+                for v in self.vehicles:
+                    v.service(t)
+                if self.physics_start_s is None and all(v.armed for v in self.vehicles):
+                    self.physics_start_s = t
+                    log.info("both vehicles armed at t=%.3f s: physics runs", t)
+                if self.physics_start_s is not None:
+                    for i, v in enumerate(self.vehicles):
+                        self.plant.set_motor_commands(i, v.control(t))
+                    if k % self.log_every == 0:
+                        if n_rows == rows.shape[0]:
+                            rows = np.vstack([rows, np.full((ROWS_CHUNK, PLANT_ROW), np.nan)])
+                        plant_row(self.plant, rows[n_rows])
+                        rows[n_rows, 0] = t  # boot time: the clock the vehicles' telemetry carries
+                        n_rows += 1
+                    try:
+                        self.plant.step(self.substeps)
+                    except PlantFault as exc:
+                        self.fault = str(exc)
+                        log.error("%s", exc)
+                        break
+                k += 1
+                self.t_boot_s = k * self.dt_s
+                delay = wall0 + self.t_boot_s / self.speed - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                    late = False
+                elif -delay > LATE_WARN_S and not late:
+                    late = True
+                    self.late_events += 1
+                    log.warning("plant loop %.2f s behind the wall clock at t=%.2f s", -delay, self.t_boot_s)
+        finally:
+            stats = self._finish(rows[:n_rows], time.perf_counter() - wall0)
+        return stats
+
+    def _finish(self, rows: np.ndarray, wall_s: float) -> dict[str, object]:
+        np.save(self.out_dir / "plant_rows.npy", rows)
+        p = self.plant
+        stats: dict[str, object] = {
+            "mode": "vehicle",
+            "wall_s": wall_s,
+            "boot_time_s": self.t_boot_s,
+            "physics_start_s": self.physics_start_s,
+            "tension_min_n": p.min_tension_n,
+            "slack_events": p.slack_events,
+            "slack_time_s": p.slack_time_s,
+            "plant_hz": 1.0 / p.dt_s,
+            "plant_fault": self.fault,
+            "late_events": self.late_events,
+            "vehicles": [
+                {"sysid": v.sysid, "mode": v.mode_name, "armed": v.armed, **v.stats} for v in self.vehicles
+            ],
+        }
+        (self.out_dir / "plant_stats.json").write_text(json.dumps(stats, indent=2))
+        return stats
+
+    def close(self) -> None:
+        for v in self.vehicles:
+            v.close()
