@@ -150,9 +150,14 @@ class FlightStack:
             np.array([[-l1, 1.0], [-l2, 0.0]]), np.array([[l1, 0.0], [l2, 1.0]]), self.dt_pos_s
         )
 
-    def reset(self, meas: Measurements) -> None:
-        """Initialise all state from the first measurement and publish the tick -1 packet."""
-        self.tick = 0
+    def reset(self, meas: Measurements, keep_tick: bool = False) -> None:
+        """Initialise all state from the first measurement and publish the tick -1 packet.
+
+        ``keep_tick``: restart the estimators and filters mid-run (an offboard controller taking
+        control) but keep the tick count, so the peer sees one unbroken packet sequence.
+        """
+        if not keep_tick:
+            self.tick = 0
         if not self._read(meas):
             raise ValueError(f"vehicle {self.vehicle_id}: cannot start from a non-finite measurement")
         self.ude_xi_int[:] = 0.0
@@ -172,7 +177,8 @@ class FlightStack:
             assert self.trajectory is not None
             self.formation_size[:] = self.trajectory.sample(meas.t_s)[CH_L]
         self.u_t[:] = 0.0
-        self._publish(-1, meas.t_s)
+        if not keep_tick:
+            self._publish(-1, meas.t_s)
 
     def step(self, meas: Measurements) -> np.ndarray:
         """One attitude tick (and, every ``ratio`` ticks, a position tick); returns motor commands.

@@ -448,6 +448,10 @@ class GcsLink:
         """Addresses of the ground stations currently remembered, oldest first."""
         return list(self._gcs)
 
+    def gcs_last_seen_s(self) -> float | None:
+        """Link time (``service``'s clock) a ground station was last heard from, or None."""
+        return max((g.last_seen_s for g in self._gcs.values()), default=None)
+
     def stats(self) -> dict[str, int]:
         """Counters of everything received, sent, refused and ignored."""
         out = dict(self._stats)

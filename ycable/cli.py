@@ -424,8 +424,12 @@ def cmd_sitl(args: argparse.Namespace) -> int:
 
     with user_input():
         setup = load_setup(args)
-        if args.speed is not None and not args.realtime:
-            raise ValueError("--speed needs --realtime")
+        if args.speed is not None and not (args.realtime or args.offboard):
+            raise ValueError("--speed needs --realtime or --offboard")
+        if args.offboard and (args.realtime or args.no_ude or args.epsilon is not None):
+            raise ValueError("--offboard is real time with the configured gains: no --realtime, --no-ude, --epsilon")
+    if args.offboard:
+        return _sitl_offboard(args, setup)
     out_dir = prepare_out_dir(args.out, _run_label(setup.scenario, args.epsilon, not args.no_ude) + "-sitl")
     _eprint(f"sitl {setup.scenario.name}: plant + 2 flight stacks, run folder {out_dir}")
     try:
@@ -448,12 +452,39 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _sitl_offboard(args: argparse.Namespace, setup: Any) -> int:
+    from ycable.sitl import SitlError
+    from ycable.sitl_offboard import run_sitl_offboard
+
+    out_dir = prepare_out_dir(args.out, f"{setup.scenario.name}-offboard")
+    _eprint(f"sitl {setup.scenario.name} --offboard: plant in vehicle mode + 2 x ycable offboard, run folder {out_dir}")
+    try:
+        result = run_sitl_offboard(
+            args.scenario,
+            out_dir,
+            duration_s=args.duration,
+            config_dir=Path(args.config_dir) if args.config_dir else None,
+            speed=args.speed or 1.0,
+            free=args.free_ports,
+        )
+    except SitlError as exc:
+        _eprint(f"error: {exc}")
+        return EXIT_RUNTIME_ERROR
+    report_run(result, out_dir, args, setup)
+    print("  tlogs: " + ", ".join(result.summary.get("tlogs", [])) + "  (mavlogdump.py / MAVExplorer.py)")
+    return EXIT_OK
+
+
 def register_sitl(sub: Any) -> None:
     p = sub.add_parser("sitl", help="run a scenario as SITL: plant and two flight-stack processes (lockstep)")
     _add_run_options(p)
     p.add_argument("--epsilon", type=positive_float, metavar="E", help="UDE parameter epsilon (T = epsilon T*)")
     p.add_argument("--realtime", action="store_true", help="pace simulated time to the wall clock")
-    p.add_argument("--speed", type=positive_float, metavar="X", help="real-time speed factor (with --realtime)")
+    p.add_argument("--speed", type=positive_float, metavar="X",
+                   help="real-time speed factor (with --realtime or --offboard)")  # fmt: skip
+    p.add_argument("--offboard", action="store_true",
+                   help="the drop-in path: plant in vehicle mode (PX4-like MAVLink vehicles) + one `ycable offboard` "
+                   "per vehicle, in real time")  # fmt: skip
     p.add_argument(
         "--free-ports", action="store_true",
         help="move the run to free ports instead of configs/sitl.toml's (4560+N, 7447+N, 14540)",
@@ -477,6 +508,14 @@ def register_flightstack(sub: Any) -> None:
     p.set_defaults(func=fs_main.run)
 
 
+def register_offboard(sub: Any) -> None:
+    import ycable.offboard_main as ob_main
+
+    p = sub.add_parser("offboard", help="fly the cooperative position loop on PX4/ArduPilot vehicles over MAVLink")
+    ob_main.build_parser(p)
+    p.set_defaults(func=ob_main.run)
+
+
 SUBCOMMANDS: list[Register] = [
     register_sim,
     register_sweep,
@@ -484,6 +523,7 @@ SUBCOMMANDS: list[Register] = [
     register_sitl,
     register_plant,
     register_flightstack,
+    register_offboard,
     register_inspect,
 ]
 

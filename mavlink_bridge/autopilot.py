@@ -1,0 +1,94 @@
+"""What differs between PX4 and ArduPilot Copter for an offboard attitude controller (pure, no I/O).
+
+* PX4: HEARTBEAT ``custom_mode`` = main << 16 | sub << 24 (px4_custom_mode.h); OFFBOARD is main 6,
+  the hold we hand back to is AUTO.LOITER (main 4, sub 3). MAV_CMD_DO_SET_MODE: param1 =
+  MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 = main, param3 = sub.
+* ArduPilot Copter: ``custom_mode`` is the mode number; GUIDED_NOGPS = 20 takes SET_ATTITUDE_TARGET
+  without a position estimate; the hold is LOITER = 5 by default (configurable: BRAKE = 17 ...).
+  MAV_CMD_DO_SET_MODE: param1 = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 = the mode number.
+
+Both take SET_ATTITUDE_TARGET with ``type_mask`` = ignore the three body rates (attitude + thrust);
+ArduPilot rejects a quaternion that is not unit to 1e-3, so the quaternion is normalized here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink
+
+PX4_MAIN_MODE_POSCTL = 3
+PX4_MAIN_MODE_AUTO = 4
+PX4_MAIN_MODE_OFFBOARD = 6
+PX4_AUTO_SUB_MODE_LOITER = 3
+PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
+PX4_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND"}
+ARDUPILOT_GUIDED_NOGPS = 20
+ARDUPILOT_MODES = {0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL", 9: "LAND",
+                   16: "POSHOLD", 17: "BRAKE", 20: "GUIDED_NOGPS"}  # fmt: skip
+AUTOPILOT_IDS = {"px4": mavlink.MAV_AUTOPILOT_PX4, "ardupilot": mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA}
+
+TYPE_MASK_ATTITUDE_THRUST = 1 | 2 | 4  # ignore roll, pitch and yaw rate: follow q and thrust
+CUSTOM_MODE_ENABLED = float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+UINT32_MAX = 0xFFFFFFFF
+
+
+@dataclass(frozen=True)
+class Dialect:
+    """Mode numbers and names of one autopilot."""
+
+    name: str
+    hold_mode: int = 5  # ArduPilot only: the mode number to hand back to
+
+    @property
+    def autopilot_id(self) -> int:
+        return AUTOPILOT_IDS[self.name]
+
+    def offboard_params(self) -> tuple[float, float, float]:
+        """DO_SET_MODE param1..3 for the mode that follows our setpoints."""
+        if self.name == "px4":
+            return CUSTOM_MODE_ENABLED, float(PX4_MAIN_MODE_OFFBOARD), 0.0
+        return CUSTOM_MODE_ENABLED, float(ARDUPILOT_GUIDED_NOGPS), 0.0
+
+    def hold_params(self) -> tuple[float, float, float]:
+        """DO_SET_MODE param1..3 of the autopilot's own position hold."""
+        if self.name == "px4":
+            return CUSTOM_MODE_ENABLED, float(PX4_MAIN_MODE_AUTO), float(PX4_AUTO_SUB_MODE_LOITER)
+        return CUSTOM_MODE_ENABLED, float(self.hold_mode), 0.0
+
+    def is_offboard(self, custom_mode: int) -> bool:
+        if self.name == "px4":
+            return (custom_mode >> 16) & 0xFF == PX4_MAIN_MODE_OFFBOARD
+        return custom_mode == ARDUPILOT_GUIDED_NOGPS
+
+    def mode_name(self, custom_mode: int) -> str:
+        if self.name == "px4":
+            main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+            name = PX4_MAIN_MODES.get(main, f"main {main}")
+            return f"{name}.{PX4_AUTO_SUB_MODES.get(sub, sub)}" if main == PX4_MAIN_MODE_AUTO else name
+        return ARDUPILOT_MODES.get(custom_mode, f"mode {custom_mode}")
+
+
+def set_attitude_target(
+    time_boot_ms: int, target_system: int, target_component: int, q: tuple[float, ...], thrust: float
+) -> mavlink.MAVLink_set_attitude_target_message:
+    """SET_ATTITUDE_TARGET with attitude and thrust, body rates ignored; q normalized (w, x, y, z).
+
+    Refuses (ValueError) anything non-finite or a thrust outside 0..1: the callers' last line of defence.
+    """
+    n = math.sqrt(sum(float(v) * float(v) for v in q))
+    if not (math.isfinite(n) and n > 0.5 and math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
+        raise ValueError(f"refusing to send q={tuple(q)} thrust={thrust}")
+    qn = [float(v) / n for v in q]
+    return mavlink.MAVLink_set_attitude_target_message(
+        int(time_boot_ms) & UINT32_MAX, target_system, target_component, TYPE_MASK_ATTITUDE_THRUST, qn,
+        0.0, 0.0, 0.0, float(thrust),
+    )  # fmt: skip
+
+
+def command_long(
+    target_system: int, target_component: int, command: int, params: tuple[float, ...], confirmation: int = 0
+) -> mavlink.MAVLink_command_long_message:
+    p = [float(v) for v in params] + [0.0] * (7 - len(params))
+    return mavlink.MAVLink_command_long_message(target_system, target_component, command, confirmation, *p)
