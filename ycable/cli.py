@@ -448,7 +448,8 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         _eprint(f"error: {exc}")
         return EXIT_RUNTIME_ERROR
     report_run(result, out_dir, args, setup)
-    print("  tlogs: " + ", ".join(result.summary.get("tlogs", [])) + "  (mavlogdump.py / MAVExplorer.py)")
+    if not args.json:  # --json: stdout is the JSON document alone
+        print("  tlogs: " + ", ".join(result.summary.get("tlogs", [])) + "  (mavlogdump.py / MAVExplorer.py)")
     return EXIT_OK
 
 
@@ -471,7 +472,8 @@ def _sitl_offboard(args: argparse.Namespace, setup: Any) -> int:
         _eprint(f"error: {exc}")
         return EXIT_RUNTIME_ERROR
     report_run(result, out_dir, args, setup)
-    print("  tlogs: " + ", ".join(result.summary.get("tlogs", [])) + "  (mavlogdump.py / MAVExplorer.py)")
+    if not args.json:  # --json: stdout is the JSON document alone
+        print("  tlogs: " + ", ".join(result.summary.get("tlogs", [])) + "  (mavlogdump.py / MAVExplorer.py)")
     return EXIT_OK
 
 

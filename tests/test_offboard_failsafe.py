@@ -1,0 +1,223 @@
+"""`ycable offboard` hands its vehicle back to the autopilot's hold: telemetry loss, peer loss, GCS loss, Ctrl-C.
+
+Real processes: the plant in vehicle mode (two PX4-like vehicles on UDP) and one `ycable offboard`
+per vehicle, peers over Zenoh. Vehicle 1's MAVLink goes through a UDP relay in this test, so its
+telemetry can be cut while its commands still get through (a one-way radio fade).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from ycable.offboard_config import load_offboard
+from ycable.sitl import free_ports
+from ycable.sitl_config import load_sitl
+
+REPO = Path(__file__).resolve().parents[1]
+HOST = "127.0.0.1"
+ENGAGE_TIMEOUT_S = 20.0
+POLL_S = 0.01
+
+
+class UdpRelay(threading.Thread):
+    """Forwards datagrams between a vehicle and its controller; ``cut_telemetry`` drops vehicle -> controller."""
+
+    def __init__(self, listen_port: int, controller_port: int) -> None:
+        super().__init__(daemon=True)
+        self.vehicle_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.vehicle_side.bind((HOST, listen_port))
+        self.vehicle_side.settimeout(0.05)
+        self.controller_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.controller_side.bind((HOST, 0))
+        self.controller_side.settimeout(0.05)
+        self.controller = (HOST, controller_port)
+        self.vehicle: tuple[str, int] | None = None
+        self.cut_telemetry = False
+        self.running = True
+        self.back = threading.Thread(target=self._controller_to_vehicle, daemon=True)
+
+    def run(self) -> None:
+        self.back.start()
+        while self.running:
+            try:
+                data, addr = self.vehicle_side.recvfrom(65535)
+            except (TimeoutError, OSError):
+                continue
+            self.vehicle = addr
+            if not self.cut_telemetry:
+                self.controller_side.sendto(data, self.controller)
+
+    def _controller_to_vehicle(self) -> None:
+        while self.running:
+            try:
+                data, _ = self.controller_side.recvfrom(65535)
+            except (TimeoutError, OSError):
+                continue
+            if self.vehicle is not None:
+                self.vehicle_side.sendto(data, self.vehicle)
+
+    def stop(self) -> None:
+        self.running = False
+        self.join(1.0)
+        self.back.join(1.0)
+        self.vehicle_side.close()
+        self.controller_side.close()
+
+
+@dataclass
+class Formation:
+    out: Path
+    procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    relay: UdpRelay | None = None
+    gcs: socket.socket | None = None
+
+    def log(self, name: str) -> str:
+        return (self.out / f"{name}.stderr.log").read_text(errors="replace")
+
+    def wait_for(self, name: str, pattern: str, timeout_s: float) -> float:
+        """Wall time it took until ``pattern`` appears in process ``name``'s log (fails on timeout)."""
+        t0 = time.monotonic()
+        rx = re.compile(pattern)
+        while time.monotonic() - t0 < timeout_s:
+            if rx.search(self.log(name)):
+                return time.monotonic() - t0
+            time.sleep(POLL_S)
+        raise AssertionError(f"{name}: no {pattern!r} within {timeout_s} s:\n{self.log(name)[-3000:]}")
+
+    def interrupt(self, name: str, timeout_s: float = 15.0) -> int:
+        p = self.procs[name]
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            p.wait(timeout_s)
+        return p.returncode
+
+    def plant_stats(self) -> dict[str, object]:
+        return json.loads((self.out / "plant_stats.json").read_text())
+
+
+def _spawn(f: Formation, name: str, argv: list[str]) -> None:
+    with (f.out / f"{name}.stderr.log").open("wb") as err:
+        f.procs[name] = subprocess.Popen(argv, cwd=REPO, stdin=subprocess.DEVNULL, stdout=err, stderr=err,
+                                         start_new_session=True)  # fmt: skip
+
+
+@pytest.fixture
+def formation(tmp_path: Path) -> Iterator[Formation]:
+    """Plant + relay for vehicle 1 + two controllers with --arm (and a GCS link for vehicle 1), flying."""
+    sitl = load_sitl()
+    ports = free_ports(len(sitl.all_ports()) + 2)
+    sitl = sitl.with_all_ports(ports[:-2])
+    relay_target, gcs_port = ports[-2], ports[-1]
+    f = Formation(tmp_path)
+    f.gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    f.gcs.bind((HOST, gcs_port))
+    f.gcs.settimeout(0.2)
+    port_arg = ",".join(map(str, sitl.all_ports()))
+    try:
+        f.relay = UdpRelay(sitl.api_remote_ports[0], relay_target)
+        f.relay.start()
+        _spawn(f, "plant", [sys.executable, "-m", "sim_plant", "scenario1", "--vehicle-mode", "--out", str(tmp_path),
+                            "--ports", port_arg, "--duration", "120"])  # fmt: skip
+        for i, (port, gcs) in enumerate(((relay_target, ["--gcs", f"udpout:{HOST}:{gcs_port}"]),
+                                         (sitl.api_remote_ports[1], []))):  # fmt: skip
+            _spawn(f, f"offboard{i + 1}", [sys.executable, "-m", "ycable.offboard_main", "--instance", str(i),
+                                           "--vehicle", f"udpin:{HOST}:{port}", "--arm", "--ports", port_arg,
+                                           "--out", str(tmp_path), *gcs])  # fmt: skip
+        f.wait_for("offboard1", "mission clock started", ENGAGE_TIMEOUT_S)
+        yield f
+    finally:
+        for name in ("offboard1", "offboard2", "plant"):
+            p = f.procs.get(name)
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(15)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+        if f.relay is not None:
+            f.relay.stop()
+        f.gcs.close()
+
+
+def _vehicles(f: Formation) -> list[dict[str, object]]:
+    assert f.interrupt("offboard1") == 0
+    assert f.interrupt("offboard2") == 0
+    assert f.interrupt("plant") == 0
+    return f.plant_stats()["vehicles"]  # type: ignore[return-value]
+
+
+def test_telemetry_loss_hands_back_to_hold(formation: Formation) -> None:
+    cfg = load_offboard()
+    assert formation.relay is not None
+    formation.relay.cut_telemetry = True
+    dt = formation.wait_for("offboard1", r"handing back to the autopilot's hold: telemetry: position stale", 5.0)
+    print(f"telemetry cut -> hand-back after {dt * 1e3:.0f} ms (stale timeout {cfg.stale_timeout_s:g} s)")
+    assert dt < cfg.stale_timeout_s + 0.25
+    formation.wait_for("offboard2", "handing back to the autopilot's hold: peer handed its vehicle back", 2.0)
+    v1, v2 = _vehicles(formation)
+    assert v1["mode"] == v2["mode"] == "AUTO.LOITER"
+    assert v1["offboard_losses"] == 0  # the hold command got through before PX4's own COM_OF_LOSS_T
+    assert v2["offboard_losses"] == 0
+    stats = json.loads((formation.out / "offboard1_stats.json").read_text())
+    assert stats["handed_back_because"].startswith("telemetry")
+
+
+def test_peer_loss_hands_back_and_the_orphan_falls_back_by_com_of_loss_t(formation: Formation) -> None:
+    cfg = load_offboard()
+    formation.procs["offboard2"].kill()  # vehicle 2's companion computer dies
+    dt = formation.wait_for("offboard1", "handing back to the autopilot's hold: peer lost", 5.0)
+    print(f"peer killed -> vehicle 1 hand-back after {dt * 1e3:.0f} ms (peer timeout {cfg.peer_timeout_s:g} s)")
+    assert dt < cfg.peer_timeout_s + 0.25
+    formation.wait_for("plant", "vehicle 2: offboard lost", 3.0)  # no controller left: PX4's own failsafe
+    assert formation.interrupt("offboard1") == 0
+    assert formation.interrupt("plant") == 0
+    v1, v2 = formation.plant_stats()["vehicles"]  # type: ignore[misc]
+    assert v1["mode"] == v2["mode"] == "AUTO.LOITER"
+    assert v1["offboard_losses"] == 0 and v2["offboard_losses"] == 1
+
+
+def test_ground_station_loss_hands_back(formation: Formation) -> None:
+    cfg = load_offboard()
+    gcs = formation.gcs
+    assert gcs is not None
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    data, addr = gcs.recvfrom(65535)  # the controller's own link: its heartbeats arrive here
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+    t_end = time.monotonic() + 1.0
+    while time.monotonic() < t_end:  # a ground station talks for a second ...
+        gcs.sendto(hb.pack(mav), addr)
+        time.sleep(0.2)
+    # ... then goes silent: the controller hands back once the silence exceeds gcs.timeout_s
+    dt = formation.wait_for("offboard1", "handing back to the autopilot's hold: ground station lost",
+                            cfg.gcs_timeout_s + 3.0)  # fmt: skip
+    print(f"ground station silent -> hand-back after {dt:.2f} s (timeout {cfg.gcs_timeout_s:g} s)")
+    assert cfg.gcs_timeout_s - 0.5 < dt < cfg.gcs_timeout_s + 1.0
+    v1, v2 = _vehicles(formation)
+    assert v1["mode"] == v2["mode"] == "AUTO.LOITER"
+
+
+def test_ctrl_c_hands_back_and_exits_cleanly(formation: Formation) -> None:
+    t0 = time.monotonic()
+    assert formation.interrupt("offboard1") == 0
+    print(f"Ctrl-C -> hand-back confirmed and exit in {time.monotonic() - t0:.2f} s")
+    assert "handing back to the autopilot's hold: stopped (Ctrl-C / SIGTERM)" in formation.log("offboard1")
+    assert "the autopilot holds" in formation.log("offboard1")
+    formation.wait_for("offboard2", "handing back to the autopilot's hold: peer", 2.0)
+    assert formation.interrupt("offboard2") == 0
+    assert formation.interrupt("plant") == 0
+    v1, v2 = formation.plant_stats()["vehicles"]  # type: ignore[misc]
+    assert v1["mode"] == v2["mode"] == "AUTO.LOITER" and v1["offboard_losses"] == v2["offboard_losses"] == 0

@@ -1,0 +1,101 @@
+"""`ycable sitl scenario1 --offboard` end to end: real processes, MAVLink over UDP, Zenoh between controllers.
+
+The plant runs in vehicle mode (two PX4-like vehicles on their offboard ports), one `ycable offboard`
+per vehicle arms it, streams setpoints, switches it to OFFBOARD, flies the whole of scenario 1 with
+its peer and hands back to hold at the end. Run at 2x real time to keep the suite short.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from ycable.offboard_config import load_offboard
+
+REPO = Path(__file__).resolve().parents[1]
+SPEED = 2.0
+SETTLE_S = 10.0  # scenario 1 hovers for its first 10 s: the UDE converges from zero while the formation holds
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("offboard") / "run"
+    argv = [sys.executable, "-m", "ycable.cli", "sitl", "scenario1", "--offboard", "--speed", str(SPEED),
+            "--free-ports", "--out", str(out), "--json", "--no-plots"]  # fmt: skip
+    proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    (out / "cli_stdout.json").write_text(proc.stdout)
+    return out
+
+
+def summary(run_dir: Path) -> dict[str, object]:
+    return json.loads((run_dir / "cli_stdout.json").read_text())
+
+
+def series(run_dir: Path) -> dict[str, np.ndarray]:
+    data = np.genfromtxt(run_dir / "timeseries.csv", delimiter=",", names=True)
+    return {name: data[name] for name in data.dtype.names}
+
+
+def test_scenario1_flies_end_to_end_within_the_formation_error(run_dir: Path) -> None:
+    s = summary(run_dir)
+    ts = series(run_dir)
+    t, err = ts["t_s"], ts["L_m"] - ts["L_d_m"]
+    assert t[-1] > 79.0  # the whole 80 s mission, in mission time
+    settled = np.abs(err[t >= SETTLE_S]).max()
+    print(f"offboard scenario 1: formation error max {s['formation_size_error_max_m']:.4f} m, "
+          f"after {SETTLE_S:g} s {settled * 1e3:.2f} mm, final {s['formation_size_error_final_m'] * 1e3:.3f} mm")  # fmt: skip
+    assert settled < 0.005  # the formation shrinks 1 -> 0.5 m and climbs 3 m: within 5 mm throughout
+    assert abs(float(s["formation_size_error_final_m"])) < 0.002
+    # the start: the autopilot's own hold let the cable pull the vehicles together before OFFBOARD
+    assert float(s["formation_size_error_max_m"]) < 0.1
+    assert float(s["q1_position_error_final_m"]) < 0.01 and float(s["q2_position_error_final_m"]) < 0.01
+    assert s["all_finite"] and s["plant_fault"] is None and s["slack_events"] == 0
+    assert s["fallback_setpoints"] == [0, 0]
+    # the L_d the controllers flew is the scenario's: 1 m, then 0.5 m after the shrink
+    assert abs(ts["L_d_m"][0] - 1.0) < 1e-9 and abs(ts["L_d_m"][-1] - 0.5) < 1e-9
+
+
+def test_both_vehicles_end_in_the_autopilots_hold(run_dir: Path) -> None:
+    s = summary(run_dir)
+    assert s["handed_back_because"] == ["mission complete", "peer handed its vehicle back"]
+    plant = json.loads((run_dir / "plant_stats.json").read_text())
+    for v in plant["vehicles"]:
+        assert v["mode"] == "AUTO.LOITER" and v["armed"]
+        assert v["offboard_losses"] == 0  # handed back by command, before PX4's own failsafe
+        assert v["rejected_setpoints"] == 0
+
+
+def test_setpoints_streamed_at_the_configured_rate_with_intervals_requested(run_dir: Path) -> None:
+    cfg = load_offboard()
+    for vid in (1, 2):
+        mlog = mavutil.mavlink_connection(str(run_dir / f"offboard{vid}_vehicle.tlog"))
+        boot_ms: list[int] = []
+        intervals: dict[int, float] = {}
+        acks: dict[int, int] = {}
+        while (m := mlog.recv_match()) is not None:
+            kind = m.get_type()
+            if kind == "SET_ATTITUDE_TARGET":
+                boot_ms.append(m.time_boot_ms)
+                assert m.type_mask == 7 and 0.0 <= m.thrust <= 1.0
+                assert abs(sum(q * q for q in m.q) - 1.0) < 1e-6
+            elif kind == "COMMAND_LONG" and m.command == mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+                intervals[int(m.param1)] = m.param2
+            elif kind == "COMMAND_ACK":
+                acks[m.command] = m.result
+        span_s = (boot_ms[-1] - boot_ms[0]) / 1e3  # the vehicle's clock: simulated seconds
+        rate = (len(boot_ms) - 1) / span_s
+        print(f"vehicle {vid}: {len(boot_ms)} setpoints at {rate:.1f} Hz (configured {cfg.setpoint_hz:g} Hz)")
+        assert 0.9 * cfg.setpoint_hz <= rate <= 1.1 * cfg.setpoint_hz
+        assert np.max(np.diff(boot_ms)) < 500  # never a gap PX4 would call a broken stream (> 2 Hz)
+        M = mavutil.mavlink
+        for name, hz in cfg.stream_rates_hz:
+            assert intervals[getattr(M, f"MAVLINK_MSG_ID_{name}")] == pytest.approx(1e6 / hz)
+        for cmd in (M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_DO_SET_MODE):
+            assert acks[cmd] == M.MAV_RESULT_ACCEPTED
