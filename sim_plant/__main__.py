@@ -22,11 +22,18 @@ def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.Argument
     ap.add_argument("--realtime", action="store_true", help="pace simulated time to the wall clock")
     ap.add_argument("--speed", type=float, default=1.0, help="real-time speed factor (with --realtime)")
     ap.add_argument("--config-dir", type=Path, default=None)
-    ap.add_argument("--vehicle-mode", action="store_true",
-                    help="each quadrotor is a PX4-like vehicle on its MAVLink offboard port (udp 14580+N -> 14540+N); "
-                    "runs paced to the wall clock (times --speed) until stopped or --duration")
-    ap.add_argument("--com-of-loss-t", type=float, default=1.0,
-                    help="vehicle mode: PX4 COM_OF_LOSS_T, offboard loss -> Hold after this many seconds")
+    ap.add_argument(
+        "--vehicle-mode",
+        action="store_true",
+        help="each quadrotor is a PX4-like vehicle on its MAVLink offboard port (udp 14580+N -> 14540+N); "
+        "runs paced to the wall clock (times --speed) until stopped or --duration",
+    )
+    ap.add_argument(
+        "--com-of-loss-t",
+        type=float,
+        default=1.0,
+        help="vehicle mode: PX4 COM_OF_LOSS_T, offboard loss -> Hold after this many seconds",
+    )
     return ap
 
 

@@ -49,8 +49,9 @@ def test_scenario1_flies_end_to_end_within_the_formation_error(run_dir: Path) ->
     t, err = ts["t_s"], ts["L_m"] - ts["L_d_m"]
     assert t[-1] > 79.0  # the whole 80 s mission, in mission time
     settled = np.abs(err[t >= SETTLE_S]).max()
+    final_mm = float(s["formation_size_error_final_m"]) * 1e3
     print(f"offboard scenario 1: formation error max {s['formation_size_error_max_m']:.4f} m, "
-          f"after {SETTLE_S:g} s {settled * 1e3:.2f} mm, final {s['formation_size_error_final_m'] * 1e3:.3f} mm")  # fmt: skip
+          f"after {SETTLE_S:g} s {settled * 1e3:.2f} mm, final {final_mm:.3f} mm")  # fmt: skip
     assert settled < 0.005  # the formation shrinks 1 -> 0.5 m and climbs 3 m: within 5 mm throughout
     assert abs(float(s["formation_size_error_final_m"])) < 0.002
     # the start: the autopilot's own hold let the cable pull the vehicles together before OFFBOARD

@@ -25,18 +25,37 @@ EXIT_NO_VEHICLE = 3
 
 def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     ap = ap or argparse.ArgumentParser(prog="ycable offboard", description=__doc__)
-    ap.add_argument("--instance", type=int, choices=(0, 1), action="append", required=True,
-                    help="0: vehicle 1 (flies the mission), 1: vehicle 2; give it twice for both in one process")
-    ap.add_argument("--vehicle", action="append", required=True, metavar="CONNECTION",
-                    help="pymavlink connection of the autopilot, per --instance: udpin:0.0.0.0:14540, "
-                    "/dev/ttyACM0,921600, tcp:host:5760")
+    ap.add_argument(
+        "--instance",
+        type=int,
+        choices=(0, 1),
+        action="append",
+        required=True,
+        help="0: vehicle 1 (flies the mission), 1: vehicle 2; give it twice for both in one process",
+    )
+    ap.add_argument(
+        "--vehicle",
+        action="append",
+        required=True,
+        metavar="CONNECTION",
+        help="pymavlink connection of the autopilot, per --instance: udpin:0.0.0.0:14540, "
+        "/dev/ttyACM0,921600, tcp:host:5760",
+    )
     ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
-    ap.add_argument("--arm", action="store_true",
-                    help="arm the vehicle (only once both vehicles report healthy telemetry); "
-                    "without it, arming comes from the pilot or a ground station's ARM to this controller")
-    ap.add_argument("--gcs", action="append", default=None, metavar="udpout:HOST:PORT",
-                    help="this controller's own ground-station link, per --instance (telemetry, parameters, "
-                    "STATUSTEXT, ARM requests); once a ground station was heard, its loss hands back to hold")
+    ap.add_argument(
+        "--arm",
+        action="store_true",
+        help="arm the vehicle (only once both vehicles report healthy telemetry); "
+        "without it, arming comes from the pilot or a ground station's ARM to this controller",
+    )
+    ap.add_argument(
+        "--gcs",
+        action="append",
+        default=None,
+        metavar="udpout:HOST:PORT",
+        help="this controller's own ground-station link, per --instance (telemetry, parameters, "
+        "STATUSTEXT, ARM requests); once a ground station was heard, its loss hands back to hold",
+    )
     ap.add_argument("--scenario", default="scenario1", help="vehicle 1's reference (a scenario name or TOML path)")
     ap.add_argument("--out", type=Path, default=None, help="folder for the .tlog, log rows and stats")
     ap.add_argument("--ports", default=None, help=PORTS_HELP + "; only the ZENOH ports are used here")
@@ -44,10 +63,14 @@ def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.Argument
     ap.add_argument("--offboard-config", type=Path, default=None, help="default: CONFIG_DIR/offboard.toml")
     ap.add_argument("--epsilon", type=float, default=None)
     ap.add_argument("--duration", type=float, default=None, help="mission duration (default: the scenario's)")
-    ap.add_argument("--speed", type=float, default=1.0,
-                    help="clock speed factor: match the simulated vehicle's --speed (SITL only)")
-    ap.add_argument("--exit-at-end", action="store_true",
-                    help="vehicle 1: hand back to hold and exit when the scenario's duration has been flown")
+    ap.add_argument(
+        "--speed", type=float, default=1.0, help="clock speed factor: match the simulated vehicle's --speed (SITL only)"
+    )
+    ap.add_argument(
+        "--exit-at-end",
+        action="store_true",
+        help="vehicle 1: hand back to hold and exit when the scenario's duration has been flown",
+    )
     return ap
 
 

@@ -69,8 +69,10 @@ def offboard_result(out: Path, cfgs: RunConfigs, wall_s: float) -> RunResult:
             "tilt_limited": [v["tilt_limited"] for v in vstats],
             "thrust_limited": [v["thrust_limited"] for v in vstats],
             "telemetry": [v["telemetry"] for v in vstats],
-            "vehicles": [{k: p[k] for k in ("mode", "armed", "accepted_setpoints", "offboard_losses")}
-                         for p in pstats["vehicles"]],  # fmt: skip
+            "vehicles": [
+                {k: p[k] for k in ("mode", "armed", "accepted_setpoints", "offboard_losses")}
+                for p in pstats["vehicles"]
+            ],  # fmt: skip
             "tlogs": sorted(p.name for p in out.glob("*.tlog")),
         },
     )
