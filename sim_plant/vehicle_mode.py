@@ -68,9 +68,16 @@ class VehicleModeServer:
         try:
             for i in (0, 1):
                 self.vehicles.append(
-                    Px4Vehicle(self.plant, i, sitl.system_ids[i], vehicle, gains,
-                               bind=(host, sitl.api_local_ports[i]), remote=(host, sitl.api_remote_ports[i]),
-                               com_of_loss_t_s=com_of_loss_t_s)  # fmt: skip
+                    Px4Vehicle(
+                        self.plant,
+                        i,
+                        sitl.system_ids[i],
+                        vehicle,
+                        gains,
+                        bind=(host, sitl.api_local_ports[i]),
+                        remote=(host, sitl.api_remote_ports[i]),
+                        com_of_loss_t_s=com_of_loss_t_s,
+                    )  # fmt: skip
                 )
                 log.info("vehicle %d: PX4 offboard port udp:%s:%d -> %s:%d", i + 1,
                          *self.vehicles[-1].address, host, sitl.api_remote_ports[i])  # fmt: skip
@@ -142,9 +149,7 @@ class VehicleModeServer:
             "plant_hz": 1.0 / p.dt_s,
             "plant_fault": self.fault,
             "late_events": self.late_events,
-            "vehicles": [
-                {"sysid": v.sysid, "mode": v.mode_name, "armed": v.armed, **v.stats} for v in self.vehicles
-            ],
+            "vehicles": [{"sysid": v.sysid, "mode": v.mode_name, "armed": v.armed, **v.stats} for v in self.vehicles],
         }
         (self.out_dir / "plant_stats.json").write_text(json.dumps(stats, indent=2))
         return stats
