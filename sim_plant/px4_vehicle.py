@@ -32,6 +32,9 @@ PX4 semantics mirrored (see the PX4 user guide, "Offboard Mode", and commander's
   (511); MAV_CMD_REQUEST_MESSAGE (512) answers AUTOPILOT_VERSION, HEARTBEAT and every streamed
   message; MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES (520) answers AUTOPILOT_VERSION. Every
   COMMAND_LONG gets a COMMAND_ACK (UNSUPPORTED for unknown commands).
+* SYS_STATUS sensor bits as PX4 on an external position source: gyro, accel, mag, vision position,
+  AHRS, the controllers and motor outputs present/enabled/healthy, PREARM_CHECK healthy (armable); no
+  GPS, no RC. MAVSDK's ``Telemetry.health`` is built from these bits.
 
 Control laws are the project's own (:mod:`flightstack.laws`): the attitude loop is
 ``attitude_step`` (command filter, PD + UDE, mixer) exactly as ``FlightStack._attitude_tick`` calls
@@ -109,6 +112,17 @@ DEFAULT_INTERVALS_S: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE: 1.0 / 50.0,
     mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
 }
+# SYS_STATUS sensor bits: what PX4 reports for a vehicle on an external position source (mocap: vision
+# position; no GPS, no RC). MAVSDK's Telemetry.health reads them (gyro/accel/mag calibration, local position
+# from VISION_POSITION, is_armable from PREARM_CHECK); all zero, it reports an unarmable vehicle without position.
+SENSORS_PRESENT = (
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION | mavlink.MAV_SYS_STATUS_AHRS
+    | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mavlink.MAV_SYS_STATUS_PREARM_CHECK
+)  # fmt: skip
 CAPABILITIES = mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
 # Not advertised until handled: MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED, ..._COMMAND_INT.
 MAVLINK_VERSION_FIELD = 3
@@ -636,8 +650,11 @@ class Px4Vehicle:
         return mavlink.MAVLink_attitude_message(self._time_boot_ms(), *map(float, self.euler), *map(float, self.omega))
 
     def _sys_status(self) -> mavlink.MAVLink_sys_status_message:
+        """Sensors present/enabled; healthy (and PREARM_CHECK passed: arming allowed) while the state is finite."""
         bad = self.stats["bad_data"] + self.stats["parse_errors"] + self.stats["rejected_setpoints"]
-        return mavlink.MAVLink_sys_status_message(0, 0, 0, 0, UINT16_MAX, -1, -1, 0, min(bad, UINT16_MAX), 0, 0, 0, 0)
+        health = SENSORS_PRESENT if self._measured else 0
+        return mavlink.MAVLink_sys_status_message(SENSORS_PRESENT, SENSORS_PRESENT, health, 0, UINT16_MAX, -1, -1, 0,
+                                                  min(bad, UINT16_MAX), 0, 0, 0, 0)  # fmt: skip
 
     def _home_position(self) -> mavlink.MAVLink_home_position_message:
         """Home: the start position in the local frame (no GPS: latitude/longitude 0, as PX4 with mocap)."""

@@ -8,9 +8,16 @@ its socket and computes its motors, the plant sub-steps. Time is simulated throu
 
 from __future__ import annotations
 
+import json
 import math
+import signal
 import socket
+import subprocess
+import sys
+import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,6 +30,7 @@ from sim_plant.px4_vehicle import (
     CUSTOM_MODE_OFFBOARD,
     CUSTOM_MODE_POSCTL,
     DISARM_FORCE_MAGIC,
+    MS_PER_S,
     PX4_AUTO_SUB_MODE_LOITER,
     PX4_MAIN_MODE_AUTO,
     PX4_MAIN_MODE_OFFBOARD,
@@ -31,6 +39,8 @@ from sim_plant.px4_vehicle import (
     quat_from_euler,
 )
 from ycable.config import load_gains, load_vehicle
+from ycable.scenario import load_scenario
+from ycable.sitl import free_ports
 
 CLIENT_SYSID, CLIENT_COMPID = 245, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # MAVSDK-like
 POS1, POS2 = (0.0, 0.0, -1.0), (0.0, -1.0, -1.0)
@@ -43,10 +53,10 @@ LEVEL_Q = (1.0, 0.0, 0.0, 0.0)
 class Client:
     """The offboard side of one vehicle: a raw UDP socket with a pymavlink packer and parser."""
 
-    def __init__(self) -> None:
+    def __init__(self, port: int = 0) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
-        self.sock.bind(("127.0.0.1", 0))
+        self.sock.bind(("127.0.0.1", port))
         self.mav = mavlink.MAVLink(None, srcSystem=CLIENT_SYSID, srcComponent=CLIENT_COMPID)
         self.mav.robust_parsing = True
         self.received: list[mavlink.MAVLink_message] = []
@@ -359,3 +369,276 @@ def test_bad_setpoints_rejected_motors_finite(rig: Rig) -> None:
     rig.run(1.0)
     assert np.all(np.isfinite(rig.plant.pos_ned(0)))
     assert np.all(np.isfinite(v.sp_euler)) and math.isfinite(v.sp_thrust)
+
+
+def test_nan_rates_and_masked_or_infinite_thrust(rig: Rig) -> None:
+    """Beyond NaN q/thrust: NaN body rates are ignored (PX4 follows q here), -inf thrust and a NaN thrust
+    with the attitude masked out are rejected; none of it reaches a motor or the setpoint."""
+    hook = _offboard(rig)
+    rig.on_tick.remove(hook)
+    c, v = rig.clients[0], rig.vehicles[0]
+    rejected, accepted = v.stats["rejected_setpoints"], v.stats["accepted_setpoints"]
+    nan = math.nan
+    ignore_attitude = 7 | 128
+
+    def send(t: float) -> None:
+        c.send(mavlink.MAVLink_set_attitude_target_message(0, 1, 1, 0, LEVEL_Q, nan, nan, nan, rig.hover_thrust))
+        c.setpoint(LEVEL_Q, -math.inf)
+        c.setpoint((nan, nan, nan, nan), nan, type_mask=ignore_attitude)
+
+    rig.on_tick.append(send)
+    rig.run(1.0)  # Rig.tick asserts finite motors every tick
+    n = round(1.0 / rig.dt_s)
+    assert v.stats["accepted_setpoints"] - accepted == n  # the NaN-rate ones: rates are never followed
+    assert v.stats["rejected_setpoints"] - rejected == 2 * n
+    assert v.custom_mode == CUSTOM_MODE_OFFBOARD
+    assert np.all(np.isfinite(v.sp_euler)) and v.sp_thrust == pytest.approx(rig.hover_thrust)
+    assert v.stats["nan_rejects"] == 0
+
+
+def test_sys_status_sensor_health_and_prearm_like_px4(rig: Rig) -> None:
+    """MAVSDK's Telemetry.health reads SYS_STATUS: gyro/accel/mag, local position (vision), armable."""
+    rig.service_only()
+    m = rig.clients[0].of_type("SYS_STATUS")[-1]
+    for bit in (
+        mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO,
+        mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL,
+        mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG,
+        mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION,
+        mavlink.MAV_SYS_STATUS_PREARM_CHECK,
+    ):
+        assert m.onboard_control_sensors_present & bit and m.onboard_control_sensors_enabled & bit, bit
+        assert m.onboard_control_sensors_health & bit, bit
+    assert not m.onboard_control_sensors_present & mavlink.MAV_SYS_STATUS_SENSOR_GPS  # no global position
+    assert not m.onboard_control_sensors_present & mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+
+
+# --- the vehicle-mode process (python -m sim_plant --vehicle-mode) over real UDP --------------------------------------
+REPO = Path(__file__).resolve().parents[1]
+PROC_COM_OF_LOSS_T_S = 0.7  # not the default 1 s: --com-of-loss-t must reach the vehicles
+API_REMOTE0, API_LOCAL0 = 5, 7  # indices in SitlConfig.all_ports() order; vehicle 2 at +1
+HEARTBEAT_PERIOD_S = 1.0
+TIMESTAMPED = ("ATTITUDE", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION")  # carry time_boot_ms (vehicle time)
+FAST_ATTITUDE_US = 4000  # ATTITUDE at the attitude rate (250 Hz): every vehicle tick is time-stamped
+
+
+@dataclass
+class VehicleProcess:
+    proc: subprocess.Popen[bytes]
+    ports: list[int]
+    out: Path
+    stderr_path: Path
+
+    def log(self) -> str:
+        return self.stderr_path.read_text(errors="replace")[-3000:]
+
+
+@pytest.fixture
+def vehicle_process(tmp_path: Path) -> Iterator[VehicleProcess]:
+    """The vehicle-mode plant process on free ports; SIGINT (then kill) by its own pid, whatever happens."""
+    ports = free_ports(9)
+    out, stderr_path = tmp_path / "run", tmp_path / "plant.stderr.log"
+    argv = [sys.executable, "-m", "sim_plant", "scenario1", "--out", str(out), "--vehicle-mode", "--duration", "120",
+            "--com-of-loss-t", str(PROC_COM_OF_LOSS_T_S), "--ports", ",".join(map(str, ports))]  # fmt: skip
+    with stderr_path.open("wb") as err:
+        proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        yield VehicleProcess(proc, ports, out, stderr_path)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=10)
+
+
+def _trim_roll() -> float:
+    """Vehicle 1's hover roll in scenario1 [rad]: it balances its upper cable's pull towards the knot (west).
+
+    Level, the pull (the horizontal share of half the payload weight, cable at 45 deg) drifts vehicle 1 into
+    vehicle 2 within a few seconds of offboard flight.
+    """
+    vp, sc = load_vehicle(), load_scenario("scenario1")
+    half_gap = 0.5 * math.dist(sc.pos1_ned_m, sc.pos2_ned_m)
+    pull = 0.5 * vp.payload_mass_kg * vp.gravity_m_s2 * half_gap / math.sqrt(vp.upper_cable_m**2 - half_gap**2)
+    return math.atan2(pull, (vp.mass_kg + 0.5 * vp.payload_mass_kg) * vp.gravity_m_s2)
+
+
+def _vehicle_time(msgs: list[mavlink.MAVLink_message], i: int, step: int) -> float | None:
+    """time_boot_ms [s] of the nearest time-stamped message after (step 1) or before (step -1) index ``i``."""
+    j = i + step
+    while 0 <= j < len(msgs):
+        if msgs[j].get_type() in TIMESTAMPED:
+            return msgs[j].time_boot_ms / MS_PER_S
+        j += step
+    return None
+
+
+def _index(msgs: list[mavlink.MAVLink_message], pred: Callable[[mavlink.MAVLink_message], bool], start: int = 0) -> int:
+    return next((i for i in range(start, len(msgs)) if pred(msgs[i])), -1)
+
+
+class Streamer:
+    """SET_ATTITUDE_TARGET at STREAM_HZ of wall time, stamped with the latest vehicle time seen before each send."""
+
+    def __init__(self, c: Client, q: tuple[float, float, float, float], thrust: float) -> None:
+        self.c, self.q, self.thrust = c, q, thrust
+        self.first_s = math.nan
+        self.last_s = math.nan
+        self.bad: list[tuple[tuple[float, float, float, float], float]] = []  # sent along with each valid one
+        self.n_bad = 0
+
+    def __call__(self) -> None:
+        t = _vehicle_time(self.c.received, len(self.c.received), -1)
+        assert t is not None
+        self.c.setpoint(self.q, self.thrust)
+        for q, thrust in self.bad:
+            self.c.setpoint(q, thrust)
+            self.n_bad += 1
+        if math.isnan(self.first_s):
+            self.first_s = t
+        self.last_s = t
+
+    def vehicle_time(self) -> float:
+        t = _vehicle_time(self.c.received, len(self.c.received), -1)
+        return math.nan if t is None else t
+
+
+def _pump(
+    clients: list[Client], seconds: float, stream: Streamer | None = None, until: Callable[[], bool] | None = None
+) -> bool:
+    """Drain the clients (and stream) for ``seconds`` of wall time or until ``until()``; returns whether it held."""
+    t_end = time.monotonic() + seconds
+    next_sp = time.monotonic()
+    while True:
+        now = time.monotonic()
+        for c in clients:
+            c.drain()
+        if stream is not None and now >= next_sp:
+            stream()
+            next_sp = max(next_sp + 1.0 / STREAM_HZ, now)
+        if until is not None and until():
+            return True
+        if now >= t_end:
+            return False
+        time.sleep(0.001)
+
+
+def _command_ack(clients: list[Client], c: Client, stream: Streamer | None, command: int, *params: float) -> int:
+    """Send a COMMAND_LONG and wait (streaming on) for its ACK; returns its index in ``c.received``."""
+    start = len(c.received)
+    c.command(command, *params)
+    is_ack = lambda m: m.get_type() == "COMMAND_ACK" and m.command == command  # noqa: E731
+    assert _pump(clients, 2.0, stream, until=lambda: _index(c.received, is_ack, start) >= 0), f"no ACK to {command}"
+    return _index(c.received, is_ack, start)
+
+
+def test_process_offboard_proof_of_life_nan_setpoints_and_loss_failsafe(vehicle_process: VehicleProcess) -> None:
+    """pymavlink against the real process: OFFBOARD denied < 1 s of stream, accepted after; NaN setpoints
+    rejected and counted while a valid stream keeps OFFBOARD; stream stopped -> AUTO.LOITER COM_OF_LOSS_T
+    after the last setpoint (vehicle time), first in the STATUSTEXT, then in the next 1 Hz HEARTBEAT."""
+    vp = vehicle_process
+    t_wall0 = time.monotonic()
+    params = load_vehicle()
+    hover = (params.mass_kg + 0.5 * params.payload_mass_kg) * params.gravity_m_s2 / params.max_thrust_n
+    trim = _trim_roll()
+    c1, c2 = Client(vp.ports[API_REMOTE0]), Client(vp.ports[API_REMOTE0 + 1])
+    clients = [c1, c2]
+    try:
+        for i, c in enumerate(clients):
+            c.target, c.sysid = ("127.0.0.1", vp.ports[API_LOCAL0 + i]), i + 1
+        assert _pump(clients, 10.0, until=lambda: all(c.of_type("HEARTBEAT") for c in clients)), vp.log()
+        k = _command_ack(clients, c1, None, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE,
+                         FAST_ATTITUDE_US)  # fmt: skip
+        assert c1.received[k].result == mavlink.MAV_RESULT_ACCEPTED
+        for c in clients:
+            k = _command_ack(clients, c, None, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            assert c.received[k].result == mavlink.MAV_RESULT_ACCEPTED
+
+        # --- proof of life: DENIED after 0.3 s of stream, ACCEPTED after > 1 s ---
+        stream = Streamer(c1, quat_from_euler(trim, 0.0, 0.0), hover)
+        _pump(clients, 0.3, stream)
+        k = _command_ack(clients, c1, stream, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                         PX4_MAIN_MODE_OFFBOARD)  # fmt: skip
+        assert c1.received[k].result == mavlink.MAV_RESULT_DENIED
+        t_denied = _vehicle_time(c1.received, k, 1) or stream.vehicle_time()
+        assert t_denied - stream.first_s < 1.0
+        assert any(
+            m.text.startswith("Switching to Offboard is currently not available") for m in c1.of_type("STATUSTEXT")
+        )
+        assert _pump(clients, 2.0, stream, until=lambda: stream.vehicle_time() - stream.first_s > 1.2)
+        k = _command_ack(clients, c1, stream, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                         PX4_MAIN_MODE_OFFBOARD)  # fmt: skip
+        assert c1.received[k].result == mavlink.MAV_RESULT_ACCEPTED
+        t_offboard = _vehicle_time(c1.received, k, 1) or stream.vehicle_time()
+        assert t_offboard - stream.first_s > 1.0
+        k = _command_ack(clients, c1, stream, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+        assert c1.received[k].result == mavlink.MAV_RESULT_ACCEPTED
+        hb = [m for m in c1.received[k - 3 :] if m.get_type() == "HEARTBEAT"]  # the reply precedes its ACK
+        assert hb and hb[-1].custom_mode == CUSTOM_MODE_OFFBOARD
+
+        # --- NaN setpoints along with the valid stream: rejected, counted, harmless ---
+        nan = math.nan
+        stream.bad = [((nan, 0.0, 0.0, 0.0), hover), (LEVEL_Q, nan), ((nan, nan, nan, nan), nan), (LEVEL_Q, math.inf)]
+        start = len(c1.received)
+        _pump(clients, 1.2, stream)
+        stream.bad = []
+        n_bad = stream.n_bad
+        assert n_bad >= 4 * 15
+        window = c1.received[start:]
+        hbs = [m for m in window if m.get_type() == "HEARTBEAT"]
+        assert hbs and all(m.custom_mode == CUSTOM_MODE_OFFBOARD for m in hbs)  # the valid stream keeps OFFBOARD
+        att = [m for m in window if m.get_type() == "ATTITUDE"]
+        assert len(att) > 200
+        assert all(abs(m.roll - trim) < math.radians(1.0) and abs(m.pitch) < math.radians(1.0) for m in att)
+        # SYS_STATUS errors_comm counts the rejected setpoints (no other bad input was sent)
+        is_counted = lambda: any(m.errors_comm == n_bad for m in c1.of_type("SYS_STATUS")[-2:])  # noqa: E731
+        assert _pump(clients, 2.5, stream, until=is_counted), [m.errors_comm for m in c1.of_type("SYS_STATUS")]
+
+        # --- the stream stops: COM_OF_LOSS_T after the last setpoint -> AUTO.LOITER ---
+        last_sp = stream.last_s
+        start = len(c1.received)
+        is_lost = lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("offboard lost")  # noqa: E731
+        assert _pump(clients, PROC_COM_OF_LOSS_T_S + 2.0, until=lambda: _index(c1.received, is_lost, start) >= 0)
+        k = _index(c1.received, is_lost, start)
+        t_lost = _vehicle_time(c1.received, k, 1)
+        if t_lost is None:  # the switching tick's ATTITUDE not drained yet
+            assert _pump(clients, 0.5, until=lambda: _vehicle_time(c1.received, k, 1) is not None)
+            t_lost = _vehicle_time(c1.received, k, 1)
+        assert t_lost is not None
+        loss_s = t_lost - last_sp  # >= the true gap: last_sp is a lower bound of the vehicle time it arrived
+        assert PROC_COM_OF_LOSS_T_S < loss_s <= PROC_COM_OF_LOSS_T_S + 0.1, loss_s
+        assert all(m.custom_mode == CUSTOM_MODE_OFFBOARD for m in c1.received[start:k] if m.get_type() == "HEARTBEAT")
+        is_hb = lambda m: m.get_type() == "HEARTBEAT"  # noqa: E731
+        assert _pump(clients, HEARTBEAT_PERIOD_S + 0.5, until=lambda: _index(c1.received, is_hb, k) >= 0)
+        h = _index(c1.received, is_hb, k)
+        assert c1.received[h].custom_mode == CUSTOM_MODE_HOLD
+        assert _pump(clients, 0.5, until=lambda: _vehicle_time(c1.received, h, 1) is not None)
+        hb_s = _vehicle_time(c1.received, h, 1)
+        assert hb_s is not None and hb_s - last_sp <= PROC_COM_OF_LOSS_T_S + HEARTBEAT_PERIOD_S + 0.1
+        _pump(clients, 1.0)  # holding
+        lp = c1.of_type("LOCAL_POSITION_NED")[-1]
+        assert all(math.isfinite(v) for v in (lp.x, lp.y, lp.z, lp.vx, lp.vy, lp.vz))
+        assert c1.of_type("HEARTBEAT")[-1].custom_mode == CUSTOM_MODE_HOLD
+    finally:
+        for c in clients:
+            c.sock.close()
+
+    # --- Ctrl-C ends the run cleanly; the vehicle's own counts agree ---
+    vp.proc.send_signal(signal.SIGINT)
+    assert vp.proc.wait(timeout=10) == 0, vp.log()
+    stats = json.loads((vp.out / "plant_stats.json").read_text())
+    v1 = stats["vehicles"][0]
+    assert stats["plant_fault"] is None
+    assert v1["mode"] == "AUTO.LOITER" and v1["armed"] and v1["offboard_losses"] == 1
+    assert v1["rejected_setpoints"] == n_bad and v1["nan_rejects"] == 0 and v1["handler_errors"] == 0
+    rows = np.load(vp.out / "plant_rows.npy")
+    assert len(rows) > 100 and np.all(np.isfinite(rows))
+    print(
+        f"\nprocess: offboard accepted after {t_offboard - stream.first_s:.3f} s of stream (denied at "
+        f"{t_denied - stream.first_s:.3f} s); {n_bad} NaN/inf setpoints rejected; loss -> AUTO.LOITER {loss_s:.3f} s "
+        f"after the last setpoint (COM_OF_LOSS_T {PROC_COM_OF_LOSS_T_S} s), in the HEARTBEAT {hb_s - last_sp:.3f} s "
+        f"after; wall {time.monotonic() - t_wall0:.1f} s"
+    )
