@@ -31,7 +31,7 @@ PX4 semantics mirrored (see the PX4 user guide, "Offboard Mode", and commander's
 * Telemetry by simulated time (``DEFAULT_INTERVALS_S``), changed with MAV_CMD_SET_MESSAGE_INTERVAL
   (511); MAV_CMD_REQUEST_MESSAGE (512) answers AUTOPILOT_VERSION, HEARTBEAT and every streamed
   message; MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES (520) answers AUTOPILOT_VERSION. Every
-  COMMAND_LONG gets a COMMAND_ACK (UNSUPPORTED for unknown commands).
+  COMMAND_LONG or COMMAND_INT gets a COMMAND_ACK (UNSUPPORTED for unknown commands).
 * SYS_STATUS sensor bits as PX4 on an external position source: gyro, accel, mag, vision position,
   AHRS, the controllers and motor outputs present/enabled/healthy, PREARM_CHECK healthy (armable); no
   GPS, no RC. MAVSDK's ``Telemetry.health`` is built from these bits.
@@ -123,8 +123,12 @@ SENSORS_PRESENT = (
     | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     | mavlink.MAV_SYS_STATUS_PREARM_CHECK
 )  # fmt: skip
-CAPABILITIES = mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-# Not advertised until handled: MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED, ..._COMMAND_INT.
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+)
+# Not advertised until handled: MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED.
 MAVLINK_VERSION_FIELD = 3
 MIN_INTERVAL_US = 1000
 INTERVAL_DISABLE = -1.0
@@ -529,6 +533,8 @@ class Px4Vehicle:
                     self._on_set_attitude_target(m)
                 elif kind == "COMMAND_LONG":
                     self._on_command_long(m, addr)
+                elif kind == "COMMAND_INT":
+                    self._on_command_int(m, addr)
             except Exception:
                 self.stats["handler_errors"] += 1
                 log.exception("vehicle %d: error handling %s", self.sysid, kind)
@@ -574,6 +580,17 @@ class Px4Vehicle:
             return
         params = [float(m.param1), float(m.param2), float(m.param3), float(m.param4)]
         params += [float(m.param5), float(m.param6), float(m.param7)]
+        self._on_command(m, addr, params)
+
+    def _on_command_int(self, m: mavlink.MAVLink_command_int_message, addr: Address) -> None:
+        """COMMAND_INT: the same commands, params 5-7 carried as x, y (int32) and z (PX4 answers both)."""
+        if not self._for_us(m.target_system, m.target_component):
+            return
+        params = [float(m.param1), float(m.param2), float(m.param3), float(m.param4)]
+        params += [float(m.x), float(m.y), float(m.z)]
+        self._on_command(m, addr, params)
+
+    def _on_command(self, m: mavlink.MAVLink_message, addr: Address, params: list[float]) -> None:
         handler = self._commands.get(int(m.command))
         self._reply_to = addr
         if handler is None:

@@ -270,6 +270,23 @@ def test_arm_disarm_ack_and_motors(rig: Rig) -> None:
     assert np.all(rig.motors[0] == 0.0) and np.all(rig.motors[1] > 0.3)
 
 
+def test_command_int_is_answered_like_command_long(rig: Rig) -> None:
+    """PX4 takes both command encodings: COMMAND_INT carries params 5-7 as x, y, z."""
+    c = rig.clients[0]
+    rig.service_only()
+    arm = mavlink.MAVLink_command_int_message(c.sysid, 1, 0, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0,
+                                              1.0, 0.0, 0.0, 0.0, 0, 0, 0.0)  # fmt: skip
+    c.send(arm)
+    rig.service_only()
+    assert c.acks(mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == [mavlink.MAV_RESULT_ACCEPTED]
+    assert rig.vehicles[0].armed and not rig.vehicles[1].armed
+    unknown = mavlink.MAVLink_command_int_message(c.sysid, 1, 0, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0,
+                                                  0.0, 0.0, 0.0, 0.0, 0, 0, -5.0)  # fmt: skip
+    c.send(unknown)
+    rig.service_only()
+    assert c.acks(mavlink.MAV_CMD_NAV_TAKEOFF) == [mavlink.MAV_RESULT_UNSUPPORTED]
+
+
 def test_hold_baseline_both_vehicles(rig: Rig) -> None:
     rig.arm_all()
     assert rig.set_mode(0, PX4_MAIN_MODE_AUTO, PX4_AUTO_SUB_MODE_LOITER) == mavlink.MAV_RESULT_ACCEPTED

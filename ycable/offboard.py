@@ -20,7 +20,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +44,7 @@ from mavlink_bridge import autopilot as ap
 from mavlink_bridge.gcs import GcsLink
 from mavlink_bridge.params import ParamTable
 from mavlink_bridge.tlog import TlogWriter
+from ycable.config import XI_CHANNELS
 from ycable.offboard_config import OffboardConfig
 from ycable.runconfig import RunConfigs
 from ycable.sitl_flightstack import zenoh_config
@@ -86,7 +87,11 @@ class VehicleController:
         self.dialect = ap.Dialect(opts.autopilot, ocfg.ardupilot_hold_mode)
         self.vehicle = cfgs.vehicle
         # the position loop runs once per setpoint: its discretisations use that rate
-        gains = replace(cfgs.gains, position_hz=ocfg.setpoint_hz, attitude_hz=ocfg.setpoint_hz)
+        gains = ocfg.position_gains(cfgs.gains)
+        for name in XI_CHANNELS:
+            if gains.channels[name] != cfgs.gains.channels[name]:
+                log.warning("vehicle %d: UDE %s: T raised to %.0f ms (%g ticks of %g Hz)", self.vehicle_id, name,
+                            1e3 * gains.ude_time_constant(name), ocfg.ude_min_ticks, ocfg.setpoint_hz)  # fmt: skip
         self.mission = (
             MissionClock(Trajectory(cfgs.scenario.reference), cfgs.scenario.duration_s)
             if self.vehicle_id == 1

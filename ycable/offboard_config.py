@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
-from ycable.config import CONFIG_DIR, ConfigError, VehicleParams, _read_toml, _Table
+from ycable.config import CONFIG_DIR, XI_CHANNELS, ConfigError, Gains, VehicleParams, _read_toml, _Table
 
 AUTOPILOTS = ("px4", "ardupilot")
 THRUST_MEANINGS = ("climb_rate", "thrust")
@@ -19,6 +19,7 @@ class OffboardConfig:
     setpoint_hz: float = 50.0
     component_id: int = 191
     heartbeat_wait_s: float = 30.0
+    ude_min_ticks: float = 4.0
     stream_rates_hz: tuple[tuple[str, float], ...] = (("LOCAL_POSITION_NED", 50.0), ("ATTITUDE_QUATERNION", 50.0))
     min_rate_fraction: float = 0.6
     rate_window_s: float = 1.0
@@ -42,6 +43,17 @@ class OffboardConfig:
     climb_rate_down_m_s: float = 1.5
     ardupilot_hold_mode: int = 5
 
+    def position_gains(self, gains: Gains) -> Gains:
+        """gains.toml's gains for a position loop at ``setpoint_hz``: the loop rates replaced, and each
+        xi channel's UDE time constant raised to ``ude_min_ticks`` setpoint periods where it is shorter."""
+        t_min = self.ude_min_ticks / self.setpoint_hz
+        channels = dict(gains.channels)
+        for name in XI_CHANNELS:
+            ch = channels[name]
+            if gains.epsilon * ch.t_star_s < t_min:
+                channels[name] = replace(ch, t_star_s=t_min / gains.epsilon)
+        return replace(gains, channels=channels, position_hz=self.setpoint_hz, attitude_hz=self.setpoint_hz)
+
     def hover_thrust_for(self, vehicle: VehicleParams) -> float:
         """The normalized thrust that holds ``m_q g``: configured, or exact for the simulated vehicle."""
         if self.hover_thrust is not None:
@@ -53,6 +65,7 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
     path = Path(path) if path else CONFIG_DIR / "offboard.toml"
     root = _Table(_read_toml(path), path)
     link, tel, peer, gcs = root.table("link"), root.table("telemetry"), root.table("peer"), root.table("gcs")
+    loop = root.table("position_loop")
     mode, lim, thr, ap = root.table("mode"), root.table("limits"), root.table("thrust"), root.table("ardupilot")
     rates = tuple((name, tel.number(name, gt=0, le=1000)) for name in TELEMETRY_STREAMS)
     hover_raw = thr._get("hover_thrust", "model")
@@ -70,6 +83,7 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
         setpoint_hz=link.number("setpoint_hz", ge=MIN_SETPOINT_HZ, le=1000),
         component_id=int(comp),
         heartbeat_wait_s=link.number("heartbeat_wait_s", gt=0),
+        ude_min_ticks=loop.number("ude_min_ticks", ge=1, le=100),
         stream_rates_hz=rates,
         min_rate_fraction=tel.number("min_rate_fraction", gt=0, le=1),
         rate_window_s=tel.number("rate_window_s", gt=0, le=10),
@@ -93,7 +107,7 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
         climb_rate_down_m_s=ap.number("climb_rate_down_m_s", gt=0),
         ardupilot_hold_mode=int(hold),
     )
-    for t in (root, link, tel, peer, gcs, mode, lim, thr, ap):
+    for t in (root, link, loop, tel, peer, gcs, mode, lim, thr, ap):
         t.done()
     if cfg.thrust_min >= cfg.thrust_max:
         raise ConfigError(path, "limits.MPC_THR_MIN", f"must be below MPC_THR_MAX ({cfg.thrust_max:g})")
