@@ -120,7 +120,7 @@ def attitude_setpoint(
     values = (force_n, phi_d, theta_d, psi_d) + ((climb_rate_up_m_s,) if lim.meaning == THRUST_CLIMB_RATE else ())
     if not all(math.isfinite(v) for v in values):
         yaw = psi_d if math.isfinite(psi_d) else out.yaw_rad
-        yaw = yaw if math.isfinite(yaw) else 0.0
+        yaw = math.atan2(math.sin(yaw), math.cos(yaw)) if math.isfinite(yaw) else 0.0
         out.roll_rad, out.pitch_rad, out.yaw_rad = 0.0, 0.0, yaw
         out.thrust = lim.hover_thrust if lim.meaning == THRUST_PX4 else CLIMB_RATE_HOLD
         out.q[:] = quat_from_euler(0.0, 0.0, yaw)

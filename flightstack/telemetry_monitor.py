@@ -136,8 +136,12 @@ class TelemetryMonitor:
 
     # --- checks -------------------------------------------------------------------------------------
     def _arrived(self, name: str, rx_s: float) -> None:
+        """Count an arrival; only the last window is kept (a stream nobody checks must not grow)."""
         self._first_rx.setdefault(name, rx_s)
-        self._arrivals[name].append(rx_s)
+        q = self._arrivals[name]
+        q.append(rx_s)
+        while q and q[0] < rx_s - self.rate_window_s:
+            q.popleft()
 
     def _reject(self, kind: str, why: str) -> bool:
         self.counts[why] += 1

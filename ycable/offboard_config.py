@@ -61,6 +61,13 @@ class OffboardConfig:
         return vehicle.mass_kg * vehicle.gravity_m_s2 / vehicle.max_thrust_n
 
 
+def _integer(t: _Table, name: str, lo: int, hi: int) -> int:
+    v = t.number(name, ge=lo, le=hi)
+    if v != int(v):
+        raise t.error(name, f"must be an integer, got {v:g}")
+    return int(v)
+
+
 def load_offboard(path: str | Path | None = None) -> OffboardConfig:
     path = Path(path) if path else CONFIG_DIR / "offboard.toml"
     root = _Table(_read_toml(path), path)
@@ -73,12 +80,10 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
         hover: float | None = None
     else:
         hover = thr.number("hover_thrust", gt=0, lt=1)
-    comp = link.number("component_id", ge=1, le=255)
-    if comp != int(comp):
-        raise link.error("component_id", f"must be an integer, got {comp:g}")
-    hold = ap.number("hold_mode", ge=0, le=255)
-    attempts = mode.number("mode_attempts", ge=1, le=100)
-    bad = tel.number("max_bad_samples", ge=1, le=1000)
+    comp = _integer(link, "component_id", 1, 255)
+    hold = _integer(ap, "hold_mode", 0, 255)
+    attempts = _integer(mode, "mode_attempts", 1, 100)
+    bad = _integer(tel, "max_bad_samples", 1, 1000)
     cfg = OffboardConfig(
         setpoint_hz=link.number("setpoint_hz", ge=MIN_SETPOINT_HZ, le=1000),
         component_id=int(comp),
