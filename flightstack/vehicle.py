@@ -92,6 +92,7 @@ class FlightStack:
         self.holding = False
         self.peer_missing = 0
         self.nan_rejects = 0
+        self.ude_xi_mask = np.ones(4)  # 0 for a channel whose loop the autopilot closes (no UDE there)
         # --- per-tick values, kept for telemetry ---
         self.xi = np.zeros(4)
         self.xi_dot = np.zeros(4)
@@ -196,6 +197,14 @@ class FlightStack:
         self.tick += 1
         return self.motors
 
+    def close_by_autopilot(self, channel: int) -> None:
+        """No UDE on xi channel ``channel`` (0 psi .. 3 z): the autopilot closes that loop itself (e.g.
+        ArduPilot's climb-rate thrust), so an estimate of what our command did not do would only wind up."""
+        self.ude_xi_mask[channel] = 0.0
+        self._ude_masked = True
+
+    _ude_masked = False
+
     def position_step(self, meas: Measurements) -> bool:
         """One position tick without the attitude loop, for an autopilot that flies attitude itself.
 
@@ -233,6 +242,9 @@ class FlightStack:
             self.ude_enabled, self.xi_dot, self.ude_xi_rate0, self.ude_xi_int, self.t_xi, self.dt_pos_s,
             self.u_t, self.u_c, self.f_hat_xi, self.u_xi,
         )  # fmt: skip
+        if self._ude_masked:
+            self.f_hat_xi *= self.ude_xi_mask
+            np.subtract(self.u_t + self.u_c, self.f_hat_xi, out=self.u_xi)
         laws.command_conversion(
             self.u_xi, self._euler, self.mass, self.g, self.thrust_min, self.thrust_max, self.max_tilt, self.conv
         )

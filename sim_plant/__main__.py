@@ -34,6 +34,13 @@ def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.Argument
         default=1.0,
         help="vehicle mode: PX4 COM_OF_LOSS_T, offboard loss -> Hold after this many seconds",
     )
+    ap.add_argument(
+        "--autopilot",
+        choices=("px4", "ardupilot"),
+        default="px4",
+        help="vehicle mode: the simulated vehicles' dialect; ardupilot takes GUID_OPTIONS and WPNAV_SPEED_UP/DN "
+        "from offboard.toml [ardupilot] (thrust_meaning, climb rates)",
+    )
     return ap
 
 
@@ -70,12 +77,20 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_vehicle_mode(args: argparse.Namespace, cfg: RunConfigs, sitl: SitlConfig) -> int:
-    from sim_plant.vehicle_mode import VehicleModeServer
+    from sim_plant.arducopter_vehicle import GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST
+    from sim_plant.vehicle_mode import ArduPilotParams, VehicleModeServer
+    from ycable.offboard_config import load_offboard
 
     try:
+        ardupilot = None
+        if args.autopilot == "ardupilot":  # the vehicles' parameters, as the offboard controllers expect them
+            o = load_offboard((args.config_dir / "offboard.toml") if args.config_dir else None)
+            guid = GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST if o.ardupilot_thrust_meaning == "thrust" else 0
+            ardupilot = ArduPilotParams(guid, o.climb_rate_up_m_s, o.climb_rate_down_m_s)
         server = VehicleModeServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, speed=args.speed,
-                                   com_of_loss_t_s=args.com_of_loss_t, max_duration_s=args.duration)  # fmt: skip
-    except (OSError, ValueError) as exc:
+                                   com_of_loss_t_s=args.com_of_loss_t, max_duration_s=args.duration,
+                                   ardupilot=ardupilot)  # fmt: skip
+    except (ConfigError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:

@@ -146,7 +146,18 @@ COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
 
 
 class Px4Vehicle:
-    """Vehicle ``index`` (0/1) of ``plant`` as a PX4 vehicle on a MAVLink UDP offboard port."""
+    """Vehicle ``index`` (0/1) of ``plant`` as a PX4 vehicle on a MAVLink UDP offboard port.
+
+    The dialect lives in the class attributes and the ``_cmd_set_mode`` / ``_check_offboard_loss`` /
+    ``_setpoint_acceptable`` / ``_offboard_force_n`` hooks, so another autopilot's vehicle
+    (:class:`sim_plant.arducopter_vehicle.ArduCopterVehicle`) is a subclass.
+    """
+
+    AUTOPILOT = mavlink.MAV_AUTOPILOT_PX4
+    BOOT_MODE = CUSTOM_MODE_POSCTL
+    OFFBOARD_MODE = CUSTOM_MODE_OFFBOARD  # the mode that follows SET_ATTITUDE_TARGET
+    HOLD_MODES: tuple[int, ...] = HOLD_MODES
+    MODE_NAMES = {CUSTOM_MODE_POSCTL: "POSCTL", CUSTOM_MODE_HOLD: "AUTO.LOITER", CUSTOM_MODE_OFFBOARD: "OFFBOARD"}
 
     def __init__(
         self,
@@ -183,7 +194,7 @@ class Px4Vehicle:
 
         # --- commander state ---
         self.armed = False
-        self.custom_mode = CUSTOM_MODE_POSCTL
+        self.custom_mode = self.BOOT_MODE
         self.now_s = 0.0
         self._sp_last_s = -math.inf  # last valid setpoint
         self._sp_stream_start_s = math.inf  # start of the current unbroken (> 2 Hz) stream
@@ -286,9 +297,7 @@ class Px4Vehicle:
 
     @property
     def mode_name(self) -> str:
-        return {CUSTOM_MODE_POSCTL: "POSCTL", CUSTOM_MODE_HOLD: "AUTO.LOITER", CUSTOM_MODE_OFFBOARD: "OFFBOARD"}[
-            self.custom_mode
-        ]
+        return self.MODE_NAMES[self.custom_mode]
 
     def offboard_signal_ok(self, t_s: float) -> bool:
         """PX4's offboard availability: an unbroken > 2 Hz valid stream for more than 1 s."""
@@ -325,12 +334,12 @@ class Px4Vehicle:
         if not self._measured:
             self.stats["nan_rejects"] += 1
             return self.motors.copy()
-        if self.custom_mode == CUSTOM_MODE_OFFBOARD:
+        if self.custom_mode == self.OFFBOARD_MODE:
             phi_d = min(max(self.sp_euler[0], -self.max_tilt), self.max_tilt)
             theta_d = min(max(self.sp_euler[1], -self.max_tilt), self.max_tilt)
             e_psi = laws.wrap_pi(self.sp_euler[2] - self.xi[0])
             u_psi = self.kp_xi[0] * e_psi - self.kd_xi[0] * self.xi_dot[0]
-            self.conv[0] = self.sp_thrust * self.max_thrust_n
+            self.conv[0] = self._offboard_force_n()
             self.conv[1], self.conv[2] = phi_d, theta_d
             self._track_disturbance(float(self.conv[0]), u_psi)
         else:
@@ -356,6 +365,10 @@ class Px4Vehicle:
         if not ok:  # the mixer left the motors untouched
             self.stats["nan_rejects"] += 1
         return self.motors.copy()
+
+    def _offboard_force_n(self) -> float:
+        """Collective thrust [N] in the offboard mode: PX4's thrust is normalized 0..1 of the maximum."""
+        return self.sp_thrust * self.max_thrust_n
 
     def _track_disturbance(self, thrust_n: float, u_psi: float) -> None:
         """Keep the position UDE running while OFFBOARD flies, so Hold starts with f_hat (the cable pull).
@@ -395,7 +408,7 @@ class Px4Vehicle:
     def _set_mode(self, custom_mode: int) -> None:
         if custom_mode != self.custom_mode:
             log.info("vehicle %d: mode %s -> %s", self.sysid, self.custom_mode, custom_mode)
-        if custom_mode in HOLD_MODES and (self.custom_mode not in HOLD_MODES or not self.armed):
+        if custom_mode in self.HOLD_MODES and (self.custom_mode not in self.HOLD_MODES or not self.armed):
             self._start_hold()
         self.custom_mode = custom_mode
 
@@ -417,7 +430,7 @@ class Px4Vehicle:
 
     def _check_offboard_loss(self) -> None:
         """COM_OF_LOSS_T failsafe: OFFBOARD without a valid setpoint for that long -> Hold."""
-        if self.custom_mode != CUSTOM_MODE_OFFBOARD:
+        if self.custom_mode != self.OFFBOARD_MODE:
             return
         if self.now_s - self._sp_last_s <= self.com_of_loss_t_s:
             return
@@ -564,6 +577,9 @@ class Px4Vehicle:
             if not QUAT_MIN_NORM <= norm <= QUAT_MAX_NORM:  # False for NaN too
                 self.stats["rejected_setpoints"] += 1
                 return
+            if not self._setpoint_acceptable(norm):
+                self.stats["rejected_setpoints"] += 1
+                return
             euler = euler_from_quat(*q)
         elif self._sp_last_s == -math.inf:  # attitude ignored and none yet: level, current yaw
             euler = (0.0, 0.0, float(self.xi[0]))
@@ -574,6 +590,10 @@ class Px4Vehicle:
             self._sp_stream_start_s = self.now_s  # the stream (re)starts
         self._sp_last_s = self.now_s
         self.stats["accepted_setpoints"] += 1
+
+    def _setpoint_acceptable(self, q_norm: float) -> bool:
+        """Dialect check of an otherwise valid setpoint (PX4 normalizes any near-unit quaternion)."""
+        return True
 
     def _on_command_long(self, m: mavlink.MAVLink_command_long_message, addr: Address) -> None:
         if not self._for_us(m.target_system, m.target_component):
@@ -652,7 +672,7 @@ class Px4Vehicle:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
         status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
         return mavlink.MAVLink_heartbeat_message(
-            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, self.custom_mode, status, MAVLINK_VERSION_FIELD
+            mavlink.MAV_TYPE_QUADROTOR, self.AUTOPILOT, base, self.custom_mode, status, MAVLINK_VERSION_FIELD
         )
 
     def _local_position(self) -> mavlink.MAVLink_local_position_ned_message:

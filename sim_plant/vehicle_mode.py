@@ -1,4 +1,4 @@
-"""Vehicle mode of the plant process: the physics with two PX4-like vehicles on MAVLink offboard ports.
+"""Vehicle mode of the plant process: the physics with two PX4-like (or ArduCopter-like) MAVLink vehicles.
 
 Each simulated quadrotor is a :class:`~sim_plant.px4_vehicle.Px4Vehicle` on its own UDP socket (PX4
 SITL's ports: it listens on ``api_local_base_port + N`` and sends to ``api_remote_base_port + N``,
@@ -20,10 +20,12 @@ import json
 import logging
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from sim_plant.arducopter_vehicle import ArduCopterVehicle
 from sim_plant.plant import Plant, PlantFault
 from sim_plant.px4_vehicle import Px4Vehicle
 from ycable.config import Gains, VehicleParams
@@ -31,6 +33,16 @@ from ycable.scenario import Scenario
 from ycable.sitl_config import SitlConfig
 
 log = logging.getLogger("sim_plant")
+
+
+@dataclass(frozen=True)
+class ArduPilotParams:
+    """The simulated ArduCopters' parameters that an offboard attitude controller depends on."""
+
+    guid_options: int = 0  # GUID_OPTIONS (bit 3: SET_ATTITUDE_TARGET thrust is thrust)
+    climb_up_m_s: float = 2.5  # WPNAV_SPEED_UP
+    climb_down_m_s: float = 1.5  # WPNAV_SPEED_DN
+
 
 ROWS_CHUNK = 4096  # log rows are allocated in chunks: the run's length is not known in advance
 LATE_WARN_S = 0.5  # a loop this far behind the wall clock is reported once per occurrence
@@ -49,6 +61,7 @@ class VehicleModeServer:
         speed: float = 1.0,
         com_of_loss_t_s: float = 1.0,
         max_duration_s: float | None = None,
+        ardupilot: ArduPilotParams | None = None,
     ) -> None:
         if not (math.isfinite(speed) and speed > 0):
             raise ValueError(f"speed must be > 0, got {speed}")
@@ -67,20 +80,17 @@ class VehicleModeServer:
         self.vehicles: list[Px4Vehicle] = []
         try:
             for i in (0, 1):
-                self.vehicles.append(
-                    Px4Vehicle(
-                        self.plant,
-                        i,
-                        sitl.system_ids[i],
-                        vehicle,
-                        gains,
-                        bind=(host, sitl.api_local_ports[i]),
-                        remote=(host, sitl.api_remote_ports[i]),
-                        com_of_loss_t_s=com_of_loss_t_s,
-                    )  # fmt: skip
-                )
-                log.info("vehicle %d: PX4 offboard port udp:%s:%d -> %s:%d", i + 1,
-                         *self.vehicles[-1].address, host, sitl.api_remote_ports[i])  # fmt: skip
+                where = {"bind": (host, sitl.api_local_ports[i]), "remote": (host, sitl.api_remote_ports[i])}
+                if ardupilot is None:
+                    v: Px4Vehicle = Px4Vehicle(self.plant, i, sitl.system_ids[i], vehicle, gains, **where,
+                                               com_of_loss_t_s=com_of_loss_t_s)  # fmt: skip
+                else:
+                    v = ArduCopterVehicle(self.plant, i, sitl.system_ids[i], vehicle, gains, **where,
+                                          guid_options=ardupilot.guid_options, climb_up_m_s=ardupilot.climb_up_m_s,
+                                          climb_down_m_s=ardupilot.climb_down_m_s)  # fmt: skip
+                self.vehicles.append(v)
+                log.info("vehicle %d: %s offboard port udp:%s:%d -> %s:%d", i + 1, type(v).__name__,
+                         *v.address, host, sitl.api_remote_ports[i])  # fmt: skip
         except OSError:
             self.close()
             raise
@@ -152,6 +162,7 @@ class VehicleModeServer:
             "vehicles": [{"sysid": v.sysid, "mode": v.mode_name, "armed": v.armed, **v.stats} for v in self.vehicles],
         }
         (self.out_dir / "plant_stats.json").write_text(json.dumps(stats, indent=2))
+        log.info("stopped at t=%.3f s: %d log rows and the stats written", self.t_boot_s, rows.shape[0])
         return stats
 
     def close(self) -> None:

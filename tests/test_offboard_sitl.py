@@ -100,3 +100,57 @@ def test_setpoints_streamed_at_the_configured_rate_with_intervals_requested(run_
             assert intervals[getattr(M, f"MAVLINK_MSG_ID_{name}")] == pytest.approx(1e6 / hz)
         for cmd in (M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_DO_SET_MODE):
             assert acks[cmd] == M.MAV_RESULT_ACCEPTED
+
+
+# --- ArduPilot: the same path against simulated ArduCopters (GUIDED_NOGPS, climb-rate thrust) ------------
+AP_DURATION_S = 25.0  # the hover, the climb and the start of the cruise
+
+
+@pytest.fixture(scope="module")
+def ardupilot_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("offboard_ap") / "run"
+    argv = [sys.executable, "-m", "ycable.cli", "sitl", "scenario1", "--offboard", "--autopilot", "ardupilot",
+            "--duration", str(AP_DURATION_S), "--speed", str(SPEED), "--free-ports", "--out", str(out), "--json",
+            "--no-plots"]  # fmt: skip
+    proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    (out / "cli_stdout.json").write_text(proc.stdout)
+    return out
+
+
+def test_ardupilot_climb_rate_path_flies_the_climb_within_the_formation_error(ardupilot_dir: Path) -> None:
+    s = summary(ardupilot_dir)
+    ts = series(ardupilot_dir)
+    t, err = ts["t_s"], ts["L_m"] - ts["L_d_m"]
+    settled = np.abs(err[t >= SETTLE_S]).max()
+    print(f"ardupilot (climb-rate thrust): formation error after {SETTLE_S:g} s {settled * 1e3:.2f} mm")
+    assert t[-1] > AP_DURATION_S - 1.0
+    assert ts["q1_z_m"][-1] < -3.9  # the 3 m climb was flown, through ArduPilot's climb-rate meaning
+    assert settled < 0.005
+    assert s["handed_back_because"] == ["mission complete", "peer handed its vehicle back"]
+    plant = json.loads((ardupilot_dir / "plant_stats.json").read_text())
+    assert [v["mode"] for v in plant["vehicles"]] == ["LOITER", "LOITER"]
+    assert all(v["rejected_setpoints"] == 0 for v in plant["vehicles"])
+
+
+def test_ardupilot_dialect_on_the_wire(ardupilot_dir: Path) -> None:
+    """GUIDED_NOGPS and LOITER by number, climb-rate thrust around 0.5, the autopilot seen as ArduPilot."""
+    M = mavutil.mavlink
+    mlog = mavutil.mavlink_connection(str(ardupilot_dir / "offboard1_vehicle.tlog"))
+    modes: list[float] = []
+    thrust: list[float] = []
+    autopilots: set[int] = set()
+    while (m := mlog.recv_match()) is not None:
+        kind = m.get_type()
+        if kind == "COMMAND_LONG" and m.command == M.MAV_CMD_DO_SET_MODE:
+            modes.append(m.param2)
+        elif kind == "SET_ATTITUDE_TARGET":
+            thrust.append(m.thrust)
+        elif kind == "HEARTBEAT" and m.type == M.MAV_TYPE_QUADROTOR:
+            autopilots.add(m.autopilot)
+    assert autopilots == {M.MAV_AUTOPILOT_ARDUPILOTMEGA}
+    assert modes[0] == 20 and modes[-1] == 5  # GUIDED_NOGPS, then back to LOITER
+    th = np.array(thrust)
+    assert np.all((th >= 0) & (th <= 1))
+    assert abs(np.median(th) - 0.5) < 0.05  # mostly "hold altitude" or a gentle climb
+    assert th.max() > 0.55  # the climb was asked for

@@ -105,16 +105,17 @@ class Client:
 class Rig:
     """The real plant with both vehicles as PX4 vehicles, stepped by hand at the attitude rate."""
 
-    def __init__(self) -> None:
+    def __init__(self, make: Callable[..., Px4Vehicle] | None = None, **kwargs: object) -> None:
         vp, gains = load_vehicle(), load_gains()
         self.plant = Plant(vp, POS1, POS2, PLANT_HZ)
         self.dt_s = 1.0 / gains.attitude_hz
         self.substeps = int(round(PLANT_HZ / gains.attitude_hz))
         self.hover_thrust = (vp.mass_kg + 0.5 * vp.payload_mass_kg) * vp.gravity_m_s2 / vp.max_thrust_n
         self.clients = [Client(), Client()]
+        if make is None:
+            make, kwargs = Px4Vehicle, {"com_of_loss_t_s": COM_OF_LOSS_T_S, **kwargs}
         self.vehicles = [
-            Px4Vehicle(self.plant, i, i + 1, vp, gains, remote=self.clients[i].address, com_of_loss_t_s=COM_OF_LOSS_T_S)
-            for i in range(2)
+            make(self.plant, i, i + 1, vp, gains, remote=self.clients[i].address, **kwargs) for i in range(2)
         ]
         for i, c in enumerate(self.clients):
             c.target, c.sysid = self.vehicles[i].address, i + 1

@@ -426,6 +426,8 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         setup = load_setup(args)
         if args.speed is not None and not (args.realtime or args.offboard):
             raise ValueError("--speed needs --realtime or --offboard")
+        if args.autopilot != "px4" and not args.offboard:
+            raise ValueError("--autopilot needs --offboard")
         if args.offboard and (args.realtime or args.no_ude or args.epsilon is not None):
             raise ValueError("--offboard is real time with the configured gains: no --realtime, --no-ude, --epsilon")
     if args.offboard:
@@ -467,6 +469,7 @@ def _sitl_offboard(args: argparse.Namespace, setup: Any) -> int:
             config_dir=Path(args.config_dir) if args.config_dir else None,
             speed=args.speed or 1.0,
             free=args.free_ports,
+            autopilot=args.autopilot,
         )
     except SitlError as exc:
         _eprint(f"error: {exc}")
@@ -487,6 +490,12 @@ def register_sitl(sub: Any) -> None:
     p.add_argument("--offboard", action="store_true",
                    help="the drop-in path: plant in vehicle mode (PX4-like MAVLink vehicles) + one `ycable offboard` "
                    "per vehicle, in real time")  # fmt: skip
+    p.add_argument(
+        "--autopilot",
+        choices=("px4", "ardupilot"),
+        default="px4",
+        help="with --offboard: the dialect of the simulated vehicles and of the controllers",
+    )
     p.add_argument(
         "--free-ports", action="store_true",
         help="move the run to free ports instead of configs/sitl.toml's (4560+N, 7447+N, 14540)",

@@ -29,6 +29,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
 from flightstack.attitude_setpoint import (
+    THRUST_CLIMB_RATE,
     THRUST_PX4,
     AttitudeSetpoint,
     SetpointLimits,
@@ -106,6 +107,8 @@ class VehicleController:
             ocfg.climb_rate_up_m_s, ocfg.climb_rate_down_m_s,
         )  # fmt: skip
         self.kz = gains.channels["z"].kp / gains.channels["z"].kd  # climb-rate meaning: first-order z loop
+        if meaning == THRUST_CLIMB_RATE:
+            self.fs.close_by_autopilot(XI_CHANNELS.index("z"))  # the autopilot flies the climb rate
         self.tel = TelemetryMonitor(dict(ocfg.stream_rates_hz), ocfg.stale_timeout_s, ocfg.rate_window_s,
                                     ocfg.min_rate_fraction, ocfg.max_position_jump_m, ocfg.max_bad_samples)  # fmt: skip
         self.sup = OffboardSupervisor(ocfg.pre_offboard_stream_s, ocfg.mode_retry_s, ocfg.mode_attempts)

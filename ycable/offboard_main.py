@@ -16,7 +16,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ycable.config import ConfigError
-from ycable.procmain import process_main
+from ycable.procmain import install_stop_handlers, process_main
 from ycable.runconfig import PORTS_HELP
 
 EXIT_CONFIG = 2
@@ -79,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
     from ycable.offboard_config import load_offboard
     from ycable.runconfig import load_run_configs, parse_ports
 
+    install_stop_handlers()  # also when started as `ycable offboard`: Ctrl-C and SIGTERM both hand back
     name = "+".join(f"offboard{i + 1}" for i in args.instance)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, datefmt="%H:%M:%S",
                         format=f"%(asctime)s.%(msecs)03d {name} %(levelname)s %(message)s")  # fmt: skip

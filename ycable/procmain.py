@@ -17,6 +17,16 @@ def process_main(
     run: Callable[[argparse.Namespace], int],
     argv: list[str] | None = None,
 ) -> int:
-    """Parse, install the SIGTERM handler, run; the process's exit code."""
-    signal.signal(signal.SIGTERM, _terminate)
+    """Parse, install the SIGTERM handler, run; the process's exit code.
+
+    SIGINT is the launchers' clean stop (hand back, write the records), so it raises
+    KeyboardInterrupt even when the parent started us with SIGINT ignored (a background job).
+    """
+    install_stop_handlers()
     return run(build_parser().parse_args(argv))
+
+
+def install_stop_handlers() -> None:
+    """SIGTERM unwinds like SIGINT (SystemExit), SIGINT raises KeyboardInterrupt: both reach ``finally``."""
+    signal.signal(signal.SIGTERM, _terminate)
+    signal.signal(signal.SIGINT, signal.default_int_handler)

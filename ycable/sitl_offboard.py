@@ -1,5 +1,8 @@
 """``ycable sitl SCENARIO --offboard``: the plant in vehicle mode and one ``ycable offboard`` per vehicle.
 
+``autopilot="ardupilot"`` makes the simulated vehicles ArduCopters (GUIDED_NOGPS, LOITER, the
+thrust meaning of offboard.toml [ardupilot]) and the controllers talk ArduPilot to them.
+
 The drop-in path of a real PX4 pair, simulated: each quadrotor is a PX4-like MAVLink vehicle on its
 offboard port (:mod:`sim_plant.vehicle_mode`), each controller a separate ``ycable offboard``
 process that arms it, streams setpoints, switches it to OFFBOARD and flies the formation with the
@@ -35,6 +38,7 @@ def run_sitl_offboard(
     speed: float = 1.0,
     free: bool = True,
     com_of_loss_t_s: float = 1.0,
+    autopilot: str = "px4",
     on_started: Callable[[SitlRun], None] | None = None,
 ) -> RunResult:
     """Run one scenario through the offboard path and return its RunResult (mission time)."""
@@ -45,7 +49,7 @@ def run_sitl_offboard(
     out_dir.mkdir(parents=True, exist_ok=True)
     ports = ",".join(str(p) for p in sitl.all_ports())
     mission_s = cfgs.scenario.duration_s
-    common = ["--out", str(out_dir), "--ports", ports, "--speed", repr(speed)]
+    common = ["--out", str(out_dir), "--ports", ports, "--speed", repr(speed), "--autopilot", autopilot]
     if config_dir is not None:
         common += ["--config-dir", str(config_dir)]
     plant_argv = [sys.executable, "-m", "sim_plant", scenario, "--vehicle-mode", *common,

@@ -1,0 +1,119 @@
+"""Vehicle mode, ArduPilot flavour: one simulated quadrotor that speaks ArduCopter's dialect.
+
+The same onboard controllers and telemetry as :class:`~sim_plant.px4_vehicle.Px4Vehicle`; what
+differs is what an offboard attitude controller meets on an ArduCopter (see the ArduPilot wiki,
+"Copter Commands in Guided Mode", and GCS_Mavlink/mode_guided):
+
+* HEARTBEAT ``autopilot`` = MAV_AUTOPILOT_ARDUPILOTMEGA, ``custom_mode`` = the mode number. Modes
+  here: LOITER (5, the boot mode: it holds where it is), BRAKE (17, holds too) and GUIDED_NOGPS (20),
+  set with MAV_CMD_DO_SET_MODE (param1 = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 = the number), any
+  time: ArduPilot has no proof-of-life rule.
+* SET_ATTITUDE_TARGET is taken only in GUIDED_NOGPS (ignored, not counted as rejected, in other
+  modes) and only with a quaternion of unit norm to within 1e-3.
+* ``thrust``: with GUID_OPTIONS bit 3 (``guid_options & 8``) real collective thrust 0..1 of the
+  maximum, as PX4; otherwise a climb-rate demand, 0.5 = hold altitude, 1 = climb at
+  ``climb_up_m_s`` (WPNAV_SPEED_UP), 0 = descend at ``climb_down_m_s`` (WPNAV_SPEED_DN), flown by the
+  vehicle's own vertical loop: ArduCopter's cascade (PSC_POSZ_P, PSC_VELZ_P defaults) on an altitude
+  target moved at the demanded rate, plus the vehicle's disturbance estimate (its "I" term).
+* GUID_TIMEOUT (3 s): with no setpoint for that long in GUIDED_NOGPS the vehicle levels and holds its
+  altitude, and stays in the mode (it does not switch to a hold mode as PX4 does).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim_plant.px4_vehicle import Px4Vehicle
+
+log = logging.getLogger(__name__)
+
+LOITER = 5
+BRAKE = 17
+GUIDED_NOGPS = 20
+MODE_NAMES = {LOITER: "LOITER", BRAKE: "BRAKE", GUIDED_NOGPS: "GUIDED_NOGPS"}
+GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST = 8  # bit 3: thrust is thrust, not a climb rate
+GUID_TIMEOUT_S = 3.0
+PSC_POSZ_P = 1.0  # ArduCopter's vertical position gain [1/s] (default)
+PSC_VELZ_P = 5.0  # ... and vertical velocity gain [1/s]: a_z = VELZ_P (v_target + POSZ_P e_z - v_z)
+QUAT_UNIT_TOL = 1e-3
+CLIMB_RATE_HOLD = 0.5
+
+
+class ArduCopterVehicle(Px4Vehicle):
+    """A Px4Vehicle with ArduCopter's modes, setpoint rules and thrust meanings (module docstring)."""
+
+    AUTOPILOT = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    BOOT_MODE = LOITER
+    OFFBOARD_MODE = GUIDED_NOGPS
+    HOLD_MODES = (LOITER, BRAKE)
+    MODE_NAMES = MODE_NAMES
+
+    def __init__(self, *args: object, guid_options: int = 0, climb_up_m_s: float = 2.5,
+                 climb_down_m_s: float = 1.5, **kwargs: object) -> None:  # fmt: skip
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+        if not (climb_up_m_s > 0 and climb_down_m_s > 0):
+            raise ValueError("climb rates must be > 0")
+        self.guid_options = int(guid_options)
+        self.climb_up_m_s = climb_up_m_s
+        self.climb_down_m_s = climb_down_m_s
+        self.z_target_m = 0.0  # the vertical loop's altitude target in the climb-rate meaning
+        self.guid_timeouts = 0
+
+    @property
+    def thrust_is_thrust(self) -> bool:
+        return bool(self.guid_options & GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST)
+
+    def _set_mode(self, custom_mode: int) -> None:
+        if custom_mode == GUIDED_NOGPS and self.custom_mode != GUIDED_NOGPS:
+            self.z_target_m = float(self.xi[3])
+            self.sp_euler[:] = (0.0, 0.0, float(self.xi[0]))  # until the first setpoint: level, this yaw
+            self.sp_thrust = CLIMB_RATE_HOLD if not self.thrust_is_thrust else self.sp_thrust
+            self._sp_last_s = self.now_s
+        super()._set_mode(custom_mode)
+
+    def _cmd_set_mode(self, p: list[float]) -> int:
+        if not (math.isfinite(p[0]) and math.isfinite(p[1])):
+            return mavlink.MAV_RESULT_DENIED
+        if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        mode = int(p[1])
+        if mode not in MODE_NAMES:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        self._set_mode(mode)
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _on_set_attitude_target(self, m: mavlink.MAVLink_set_attitude_target_message) -> None:
+        if self.custom_mode != GUIDED_NOGPS:
+            return  # ArduPilot takes attitude targets only in its guided modes
+        super()._on_set_attitude_target(m)
+
+    def _setpoint_acceptable(self, q_norm: float) -> bool:
+        return abs(q_norm - 1.0) <= QUAT_UNIT_TOL
+
+    def _check_offboard_loss(self) -> None:
+        """GUID_TIMEOUT: level out and hold altitude, stay in GUIDED_NOGPS (no mode change)."""
+        if self.custom_mode != GUIDED_NOGPS or self.now_s - self._sp_last_s <= GUID_TIMEOUT_S:
+            return
+        if self.sp_euler[0] != 0.0 or self.sp_euler[1] != 0.0 or self.sp_thrust != CLIMB_RATE_HOLD:
+            self.guid_timeouts += 1
+            log.warning("vehicle %d: GUID_TIMEOUT at t=%.3f s: level, holding altitude", self.sysid, self.now_s)
+        self.sp_euler[0] = self.sp_euler[1] = 0.0
+        self.sp_thrust = CLIMB_RATE_HOLD
+
+    def _offboard_force_n(self) -> float:
+        timed_out = self.now_s - self._sp_last_s > GUID_TIMEOUT_S
+        if self.thrust_is_thrust and not timed_out:
+            return super()._offboard_force_n()
+        # climb-rate meaning: the vehicle's vertical loop tracks an altitude target moved at the demand
+        t = self.sp_thrust - CLIMB_RATE_HOLD
+        climb_up = 2.0 * t * (self.climb_up_m_s if t >= 0 else self.climb_down_m_s)
+        vz_ref = -climb_up  # NED
+        self.z_target_m += vz_ref * self.dt_s
+        v_target = vz_ref + PSC_POSZ_P * (self.z_target_m - float(self.xi[3]))
+        u_z = PSC_VELZ_P * (v_target - float(self.xi_dot[3])) - float(self.f_hat_xi[3])  # f_hat: the base's UDE
+        cf, ct = max(math.cos(float(self.euler[0])), 0.2), max(math.cos(float(self.euler[1])), 0.2)
+        force = self.mass * (self.g - u_z) / (cf * ct)
+        return min(max(force, self.thrust_min_n), self.thrust_max_n)
