@@ -231,6 +231,7 @@ class ParamTable:
         self._form_l_value = DEFAULT_FORM_L_M
         self._form_l_get = form_l_get
         self._form_l_set = form_l_set
+        self._hooks: dict[str, tuple[Callable[[], float], Callable[[float], tuple[bool, str]] | None]] = {}
         for s in self.specs:
             if len(s.name) > PARAM_ID_LEN:
                 raise AssertionError(f"parameter name {s.name!r} is longer than {PARAM_ID_LEN} characters")
@@ -256,7 +257,24 @@ class ParamTable:
     def name_at(self, index: int) -> str:
         return self.specs[index].name
 
+    def add_hooked(
+        self, spec: ParamSpec, get: Callable[[], float], set_: Callable[[float], tuple[bool, str]] | None = None
+    ) -> None:
+        """Serve a parameter that is not a gain (e.g. an offboard safety limit) through its owner's hooks.
+
+        The table checks name, type, finiteness and ``spec``'s range; ``set_`` decides the rest and
+        returns (ok, why). Without ``set_`` the parameter is read-only.
+        """
+        if spec.name in self._by_name or len(spec.name) > PARAM_ID_LEN:
+            raise ValueError(f"parameter name {spec.name!r} is taken or longer than {PARAM_ID_LEN} characters")
+        self._index[spec.name] = len(self.specs)
+        self.specs.append(spec)
+        self._by_name[spec.name] = spec
+        self._hooks[spec.name] = (get, set_)
+
     def is_read_only(self, name: str) -> bool:
+        if name in self._hooks:
+            return self._hooks[name][1] is None
         if name == FORM_L:
             return self._form_l_set is None
         return self._by_name[name].read_only
@@ -264,6 +282,8 @@ class ParamTable:
     def get(self, name: str) -> float:
         """Current value in the parameter's unit; KeyError if unknown."""
         spec = self._by_name[name]
+        if name in self._hooks:
+            return float(self._hooks[name][0]())
         if spec.name == FORM_L:
             if self._form_l_get is not None:
                 return float(self._form_l_get())
@@ -306,7 +326,7 @@ class ParamTable:
             return f"{name}: read-only", None, v
         if not spec.min <= v <= spec.max:
             return f"{name}: {v:g} out of range [{spec.min:g}, {spec.max:g}] {spec.unit}", None, v
-        if name == FORM_L:
+        if name == FORM_L or name in self._hooks:
             return "", None, v
         assert spec.put is not None
         new = spec.put(base, v)
@@ -328,6 +348,14 @@ class ParamTable:
         reason, new, v = self.check(name, value)
         if reason:
             return False, reason, None
+        if name in self._hooks:
+            setter = self._hooks[name][1]
+            assert setter is not None
+            try:
+                ok, why = setter(v)
+            except Exception as exc:  # the owner's hook must not take the link down
+                return False, f"{name} setter failed: {exc}", None
+            return (True, "", None) if ok else (False, why or f"{name} change refused", None)
         if name == FORM_L:
             assert self._form_l_set is not None
             try:
@@ -397,6 +425,8 @@ class ParamTable:
                 raise ParamFileError(path, lineno, f"{name}: value must be finite, got {value_s}")
             if self.is_read_only(name):
                 continue
+            if name in self._hooks:
+                raise ParamFileError(path, lineno, f"{name} is not a gain: its owner's config file sets it")
             spec = self._by_name[name]
             if not spec.min <= value <= spec.max:
                 raise ParamFileError(

@@ -221,3 +221,44 @@ def test_ctrl_c_hands_back_and_exits_cleanly(formation: Formation) -> None:
     assert formation.interrupt("plant") == 0
     v1, v2 = formation.plant_stats()["vehicles"]  # type: ignore[misc]
     assert v1["mode"] == v2["mode"] == "AUTO.LOITER" and v1["offboard_losses"] == v2["offboard_losses"] == 0
+
+
+def _param_value(gcs: socket.socket, name: str, timeout_s: float = 2.0) -> float:
+    """The next PARAM_VALUE for ``name`` that arrives on the ground-station socket."""
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            data = gcs.recv(65535)
+        except TimeoutError:
+            continue
+        for m in parser.parse_buffer(data) or []:
+            if m.get_type() == "PARAM_VALUE" and m.param_id.rstrip("\x00") == name:
+                return float(m.param_value)
+    raise AssertionError(f"no PARAM_VALUE {name} within {timeout_s} s")
+
+
+def test_safety_limits_are_live_mavlink_parameters(formation: Formation) -> None:
+    """offboard.toml's limits as OFB_* parameters: read, changed live, and refused when inconsistent."""
+    cfg = load_offboard()
+    gcs = formation.gcs
+    assert gcs is not None
+    _, addr = gcs.recvfrom(65535)
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    sysid, compid = 1, cfg.component_id
+
+    def send(msg: mavlink.MAVLink_message) -> None:
+        gcs.sendto(msg.pack(mav), addr)
+
+    send(mavlink.MAVLink_param_request_read_message(sysid, compid, b"OFB_TILTMAX", -1))
+    assert _param_value(gcs, "OFB_TILTMAX") == pytest.approx(35.0)
+    send(mavlink.MAVLink_param_set_message(sysid, compid, b"OFB_TILTMAX", 20.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    assert _param_value(gcs, "OFB_TILTMAX") == pytest.approx(20.0)
+    formation.wait_for("offboard1", r"limit tilt_max_rad = 0\.349", 2.0)
+    # above the hover thrust (0.4): SetpointLimits refuses, the value stays
+    send(mavlink.MAVLink_param_set_message(sysid, compid, b"OFB_THR_MIN", 0.45, mavlink.MAV_PARAM_TYPE_REAL32))
+    assert _param_value(gcs, "OFB_THR_MIN") == pytest.approx(cfg.thrust_min)
+    send(mavlink.MAVLink_param_set_message(sysid, compid, b"OFB_XY_VEL_MAX", 0.05, mavlink.MAV_PARAM_TYPE_REAL32))
+    assert _param_value(gcs, "OFB_XY_VEL_MAX") == pytest.approx(cfg.vel_xy_max_m_s)  # below its range
+    assert "Traceback" not in formation.log("offboard1")

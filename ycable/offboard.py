@@ -20,7 +20,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +43,7 @@ from flightstack.trajectory import Trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from mavlink_bridge import autopilot as ap
 from mavlink_bridge.gcs import GcsLink
-from mavlink_bridge.params import ParamTable
+from mavlink_bridge.params import ParamSpec, ParamTable
 from mavlink_bridge.tlog import TlogWriter
 from ycable.config import XI_CHANNELS
 from ycable.offboard_config import OffboardConfig
@@ -121,6 +121,7 @@ class VehicleController:
         if opts.gcs_url is not None:
             host, port = parse_udpout(opts.gcs_url)
             self.params = ParamTable(gains, self.vehicle_id)
+            self._offboard_params()
             self.gcs = GcsLink(self.fs, self.params, cfgs.sitl.system_ids[opts.instance], ocfg.component_id,
                                gcs_addr=(host, port), bind=("0.0.0.0", 0), on_command=self._on_gcs_command,
                                in_air=lambda: True, armed=False,
@@ -387,6 +388,45 @@ class VehicleController:
         if seen is not None:
             self.gcs_last_s = seen if self.gcs_last_s is None else max(self.gcs_last_s, seen)
         return self.gcs_last_s is not None and now_s - self.gcs_last_s > self.ocfg.gcs_timeout_s
+
+    def _offboard_params(self) -> None:
+        """offboard.toml's safety limits, live on the ground-station link: OFB_TILTMAX = [limits]
+        MPC_TILTMAX_AIR, OFB_THR_MIN/MAX = MPC_THR_MIN/MAX, OFB_THR_HOVER = [thrust] hover_thrust,
+        OFB_XY_VEL_MAX, OFB_Z_VEL_UP/DN = MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/DN (OFB_: the gains' own
+        MPC_TILTMAX and MPC_THR_MIN/MAX, which bound (55)-(58) in the position loop, keep their names)."""
+        lim = (
+            ("OFB_TILTMAX", "deg", 5.0, 89.0, "tilt limit of the attitude setpoint", "tilt_max_rad", math.radians),
+            ("OFB_THR_MIN", "", 0.0, 0.5, "normalized thrust floor", "thrust_min", float),
+            ("OFB_THR_MAX", "", 0.5, 1.0, "normalized thrust ceiling", "thrust_max", float),
+            ("OFB_THR_HOVER", "", 0.05, 0.95, "normalized thrust that holds the vehicle alone", "hover_thrust", float),
+        )
+        for name, unit, lo, hi, text, attr, to_internal in lim:
+            back = math.degrees if to_internal is math.radians else float
+            self.params.add_hooked(ParamSpec(name, unit, lo, hi, text, None, None),
+                                   lambda a=attr, b=back: b(getattr(self.limits, a)),
+                                   lambda v, a=attr, f=to_internal: self._set_limit(a, f(v)))  # fmt: skip
+        vel = (
+            ("OFB_XY_VEL_MAX", "horizontal speed that hands back", "vel_xy_max_m_s"),
+            ("OFB_Z_VEL_UP", "climb rate that hands back", "vel_z_max_up_m_s"),
+            ("OFB_Z_VEL_DN", "descent rate that hands back", "vel_z_max_dn_m_s"),
+        )
+        for name, text, attr in vel:
+            self.params.add_hooked(ParamSpec(name, "m/s", 0.1, 20.0, text, None, None),
+                                   lambda a=attr: float(getattr(self.ocfg, a)),
+                                   lambda v, a=attr: self._set_ocfg(a, v))  # fmt: skip
+
+    def _set_limit(self, attr: str, value: float) -> tuple[bool, str]:
+        try:
+            self.limits = replace(self.limits, **{attr: value})  # SetpointLimits checks the whole set
+        except ValueError as exc:
+            return False, str(exc)
+        log.info("vehicle %d: limit %s = %g", self.vehicle_id, attr, value)
+        return True, ""
+
+    def _set_ocfg(self, attr: str, value: float) -> tuple[bool, str]:
+        self.ocfg = replace(self.ocfg, **{attr: value})
+        log.info("vehicle %d: limit %s = %g", self.vehicle_id, attr, value)
+        return True, ""
 
     def _on_gcs_command(self, command: int, params: list[float]) -> tuple[int, str]:
         """The ground station's ARM is an arming request (carried out only when both are healthy)."""
