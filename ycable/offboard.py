@@ -98,35 +98,44 @@ class VehicleController:
             if self.vehicle_id == 1
             else None
         )
-        self.link = ZenohPeerLink(self.vehicle_id, zenoh_config(cfgs, self.vehicle_id))
-        self.peer = LatestPeer(self.link, ocfg.peer_timeout_s)
-        self.fs = FlightStack(self.vehicle_id, cfgs.vehicle, gains, self.peer, self.mission)
-        meaning = THRUST_PX4 if opts.autopilot == "px4" else ocfg.ardupilot_thrust_meaning
-        self.limits = SetpointLimits(
-            ocfg.tilt_max_rad, ocfg.thrust_min, ocfg.thrust_max, ocfg.hover_thrust_for(cfgs.vehicle), meaning,
-            ocfg.climb_rate_up_m_s, ocfg.climb_rate_down_m_s,
-        )  # fmt: skip
-        self.kz = gains.channels["z"].kp / gains.channels["z"].kd  # climb-rate meaning: first-order z loop
-        if meaning == THRUST_CLIMB_RATE:
-            self.fs.close_by_autopilot(XI_CHANNELS.index("z"))  # the autopilot flies the climb rate
-        self.tel = TelemetryMonitor(dict(ocfg.stream_rates_hz), ocfg.stale_timeout_s, ocfg.rate_window_s,
-                                    ocfg.min_rate_fraction, ocfg.max_position_jump_m, ocfg.max_bad_samples)  # fmt: skip
-        self.sup = OffboardSupervisor(ocfg.pre_offboard_stream_s, ocfg.mode_retry_s, ocfg.mode_attempts)
-        os.environ["MAVLINK20"] = "1"  # ODOMETRY needs MAVLink 2; mavutil picks the dialect version from this
-        mavutil.set_dialect("ardupilotmega")  # common plus ArduPilot's messages
-        self.conn = mavutil.mavlink_connection(opts.vehicle_url, source_system=255, source_component=ocfg.component_id)
-        self.conn.mav.robust_parsing = True
-        self.tlog = TlogWriter(out_dir / f"offboard{self.vehicle_id}_vehicle.tlog")
+        self.conn: Any = None
+        self.tlog: TlogWriter | None = None
         self.gcs: GcsLink | None = None
-        if opts.gcs_url is not None:
-            host, port = parse_udpout(opts.gcs_url)
-            self.params = ParamTable(gains, self.vehicle_id)
-            self._offboard_params()
-            self.gcs = GcsLink(self.fs, self.params, cfgs.sitl.system_ids[opts.instance], ocfg.component_id,
-                               gcs_addr=(host, port), bind=("0.0.0.0", 0), on_command=self._on_gcs_command,
-                               in_air=lambda: True, armed=False,
-                               tlog=TlogWriter(out_dir / f"offboard{self.vehicle_id}_gcs.tlog"),
-                               tlog_epoch_us=EPOCH_US)  # fmt: skip
+        self.link = ZenohPeerLink(self.vehicle_id, zenoh_config(cfgs, self.vehicle_id))
+        try:  # from here on a failure must close the Zenoh session, or its threads keep the process alive
+            self.peer = LatestPeer(self.link, ocfg.peer_timeout_s)
+            self.fs = FlightStack(self.vehicle_id, cfgs.vehicle, gains, self.peer, self.mission)
+            meaning = THRUST_PX4 if opts.autopilot == "px4" else ocfg.ardupilot_thrust_meaning
+            self.limits = SetpointLimits(
+                ocfg.tilt_max_rad, ocfg.thrust_min, ocfg.thrust_max, ocfg.hover_thrust_for(cfgs.vehicle), meaning,
+                ocfg.climb_rate_up_m_s, ocfg.climb_rate_down_m_s,
+            )  # fmt: skip
+            self.kz = gains.channels["z"].kp / gains.channels["z"].kd  # climb-rate meaning: first-order z loop
+            if meaning == THRUST_CLIMB_RATE:
+                self.fs.close_by_autopilot(XI_CHANNELS.index("z"))  # the autopilot flies the climb rate
+            o = ocfg
+            self.tel = TelemetryMonitor(dict(o.stream_rates_hz), o.stale_timeout_s, o.rate_window_s,
+                                        o.min_rate_fraction, o.max_position_jump_m, o.max_bad_samples)  # fmt: skip
+            self.sup = OffboardSupervisor(ocfg.pre_offboard_stream_s, ocfg.mode_retry_s, ocfg.mode_attempts)
+            os.environ["MAVLINK20"] = "1"  # ODOMETRY needs MAVLink 2; mavutil picks the dialect version from this
+            mavutil.set_dialect("ardupilotmega")  # common plus ArduPilot's messages
+            self.conn = mavutil.mavlink_connection(
+                opts.vehicle_url, source_system=255, source_component=ocfg.component_id
+            )
+            self.conn.mav.robust_parsing = True
+            self.tlog = TlogWriter(out_dir / f"offboard{self.vehicle_id}_vehicle.tlog")
+            if opts.gcs_url is not None:
+                host, port = parse_udpout(opts.gcs_url)
+                self.params = ParamTable(gains, self.vehicle_id)
+                self._offboard_params()
+                self.gcs = GcsLink(self.fs, self.params, cfgs.sitl.system_ids[opts.instance], ocfg.component_id,
+                                   gcs_addr=(host, port), bind=("0.0.0.0", 0), on_command=self._on_gcs_command,
+                                   in_air=lambda: True, armed=False,
+                                   tlog=TlogWriter(out_dir / f"offboard{self.vehicle_id}_gcs.tlog"),
+                                   tlog_epoch_us=EPOCH_US)  # fmt: skip
+        except BaseException:
+            self.close()
+            raise
         # --- state ---
         self.target: tuple[int, int] | None = None  # the autopilot's (system, component)
         self.armed = False
@@ -493,10 +502,12 @@ class VehicleController:
 
     def close(self) -> None:
         try:
-            self.conn.close()
+            if self.conn is not None:
+                self.conn.close()
         except Exception:
             pass
-        self.tlog.close()
+        if self.tlog is not None:
+            self.tlog.close()
         if self.gcs is not None:
             self.gcs.close()
             if self.gcs.tlog is not None:
