@@ -10,14 +10,10 @@ offboard-loss failsafe (COM_OF_LOSS_T) must put the vehicle into Hold; last, Off
 from __future__ import annotations
 
 import math
-import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -25,11 +21,11 @@ from mavsdk import ComponentType, Configuration, ConnectionResult, Mavsdk
 from mavsdk.plugins.action import Action
 from mavsdk.plugins.offboard import Attitude, Offboard, OffboardError, OffboardResult
 from mavsdk.plugins.telemetry import FlightMode, Telemetry
+from processes import VehicleProcess, vehicle_mode_plant
 from pymavlink.dialects.v20 import common as mavlink
 
 from ycable.config import load_vehicle
 from ycable.scenario import load_scenario
-from ycable.sitl import free_ports
 
 REPO = Path(__file__).resolve().parents[1]
 COM_OF_LOSS_T_S = 1.0
@@ -37,37 +33,11 @@ HEARTBEAT_PERIOD_S = 1.0  # PX4 streams HEARTBEAT (the flight mode MAVSDK shows)
 API_REMOTE0, API_REMOTE1, API_LOCAL0, API_LOCAL1 = 5, 6, 7, 8  # indices in SitlConfig.all_ports() order
 
 
-@dataclass
-class VehicleProcess:
-    proc: subprocess.Popen[bytes]
-    ports: list[int]
-    out: Path
-    stderr_path: Path
-
-    def log(self) -> str:
-        return self.stderr_path.read_text(errors="replace")[-3000:]
-
-
 @pytest.fixture
 def vehicle_process(tmp_path: Path) -> Iterator[VehicleProcess]:
-    """The vehicle-mode plant process; stopped with SIGINT (then killed) by its own pid, whatever happens."""
-    ports = free_ports(9)
-    out = tmp_path / "run"
-    stderr_path = tmp_path / "plant.stderr.log"
-    argv = [sys.executable, "-m", "sim_plant", "scenario1", "--out", str(out), "--vehicle-mode", "--duration", "120",
-            "--com-of-loss-t", str(COM_OF_LOSS_T_S), "--ports", ",".join(map(str, ports))]  # fmt: skip
-    with stderr_path.open("wb") as err:
-        proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err)
-    try:
-        yield VehicleProcess(proc, ports, out, stderr_path)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=10)
+    """The vehicle-mode plant process on free ports; SIGINT (then kill) by its own pid, whatever happens."""
+    with vehicle_mode_plant(tmp_path, COM_OF_LOSS_T_S) as vp:
+        yield vp
 
 
 @pytest.fixture

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import re
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from processes import stop
 
 from ycable.config import CONFIG_DIR
 from ycable.sitl import free_ports
@@ -65,9 +66,4 @@ def test_the_wrong_autopilot_is_refused(tmp_path: Path) -> None:
         assert "runs MAV_AUTOPILOT 12, not ardupilot" in proc.stderr
         assert "-> arm" not in proc.stderr and "-> offboard" not in proc.stderr  # nothing was commanded
     finally:
-        plant.send_signal(signal.SIGINT)
-        try:
-            plant.wait(10)
-        except subprocess.TimeoutExpired:
-            plant.kill()
-            plant.wait()
+        stop(plant)

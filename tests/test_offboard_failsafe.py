@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from processes import stop
 from pymavlink.dialects.v20 import common as mavlink
 
 from ycable.offboard_config import load_offboard
@@ -140,14 +141,8 @@ def formation(tmp_path: Path) -> Iterator[Formation]:
         yield f
     finally:
         for name in ("offboard1", "offboard2", "plant"):
-            p = f.procs.get(name)
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGINT)
-                try:
-                    p.wait(15)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            if name in f.procs:
+                stop(f.procs[name], 15.0)
         if f.relay is not None:
             f.relay.stop()
         f.gcs.close()
@@ -223,7 +218,20 @@ def test_ctrl_c_hands_back_and_exits_cleanly(formation: Formation) -> None:
     assert v1["mode"] == v2["mode"] == "AUTO.LOITER" and v1["offboard_losses"] == v2["offboard_losses"] == 0
 
 
-def _param_value(gcs: socket.socket, name: str, timeout_s: float = 2.0) -> float:
+def _drain(gcs: socket.socket) -> None:
+    """Drop the telemetry backlog, so the next answer is read within its timeout."""
+    gcs.setblocking(False)
+    try:
+        while True:
+            gcs.recv(65535)
+    except BlockingIOError:
+        pass
+    finally:
+        gcs.setblocking(True)
+        gcs.settimeout(0.2)
+
+
+def _param_value(gcs: socket.socket, name: str, timeout_s: float = 5.0) -> float:
     """The next PARAM_VALUE for ``name`` that arrives on the ground-station socket."""
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
@@ -236,7 +244,7 @@ def _param_value(gcs: socket.socket, name: str, timeout_s: float = 2.0) -> float
         for m in parser.parse_buffer(data) or []:
             if m.get_type() == "PARAM_VALUE" and m.param_id.rstrip("\x00") == name:
                 return float(m.param_value)
-    raise AssertionError(f"no PARAM_VALUE {name} within {timeout_s} s")
+    raise AssertionError(f"no PARAM_VALUE {name} within {timeout_s} s")  # the log is in the fixture's folder
 
 
 def test_safety_limits_are_live_mavlink_parameters(formation: Formation) -> None:
@@ -249,13 +257,14 @@ def test_safety_limits_are_live_mavlink_parameters(formation: Formation) -> None
     sysid, compid = 1, cfg.component_id
 
     def send(msg: mavlink.MAVLink_message) -> None:
+        _drain(gcs)
         gcs.sendto(msg.pack(mav), addr)
 
     send(mavlink.MAVLink_param_request_read_message(sysid, compid, b"OFB_TILTMAX", -1))
     assert _param_value(gcs, "OFB_TILTMAX") == pytest.approx(35.0)
     send(mavlink.MAVLink_param_set_message(sysid, compid, b"OFB_TILTMAX", 20.0, mavlink.MAV_PARAM_TYPE_REAL32))
     assert _param_value(gcs, "OFB_TILTMAX") == pytest.approx(20.0)
-    formation.wait_for("offboard1", r"limit tilt_max_rad = 0\.349", 2.0)
+    formation.wait_for("offboard1", r"limit tilt_max_rad = 0\.349", 5.0)
     # above the hover thrust (0.4): SetpointLimits refuses, the value stays
     send(mavlink.MAVLink_param_set_message(sysid, compid, b"OFB_THR_MIN", 0.45, mavlink.MAV_PARAM_TYPE_REAL32))
     assert _param_value(gcs, "OFB_THR_MIN") == pytest.approx(cfg.thrust_min)

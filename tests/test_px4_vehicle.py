@@ -12,15 +12,13 @@ import json
 import math
 import signal
 import socket
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import VehicleProcess, vehicle_mode_plant
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim_plant.plant import Plant
@@ -40,7 +38,6 @@ from sim_plant.px4_vehicle import (
 )
 from ycable.config import load_gains, load_vehicle
 from ycable.scenario import load_scenario
-from ycable.sitl import free_ports
 
 CLIENT_SYSID, CLIENT_COMPID = 245, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # MAVSDK-like
 POS1, POS2 = (0.0, 0.0, -1.0), (0.0, -1.0, -1.0)
@@ -440,36 +437,11 @@ TIMESTAMPED = ("ATTITUDE", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION")  # carry
 FAST_ATTITUDE_US = 4000  # ATTITUDE at the attitude rate (250 Hz): every vehicle tick is time-stamped
 
 
-@dataclass
-class VehicleProcess:
-    proc: subprocess.Popen[bytes]
-    ports: list[int]
-    out: Path
-    stderr_path: Path
-
-    def log(self) -> str:
-        return self.stderr_path.read_text(errors="replace")[-3000:]
-
-
 @pytest.fixture
 def vehicle_process(tmp_path: Path) -> Iterator[VehicleProcess]:
     """The vehicle-mode plant process on free ports; SIGINT (then kill) by its own pid, whatever happens."""
-    ports = free_ports(9)
-    out, stderr_path = tmp_path / "run", tmp_path / "plant.stderr.log"
-    argv = [sys.executable, "-m", "sim_plant", "scenario1", "--out", str(out), "--vehicle-mode", "--duration", "120",
-            "--com-of-loss-t", str(PROC_COM_OF_LOSS_T_S), "--ports", ",".join(map(str, ports))]  # fmt: skip
-    with stderr_path.open("wb") as err:
-        proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err)
-    try:
-        yield VehicleProcess(proc, ports, out, stderr_path)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=10)
+    with vehicle_mode_plant(tmp_path, PROC_COM_OF_LOSS_T_S) as vp:
+        yield vp
 
 
 def _trim_roll() -> float:

@@ -449,13 +449,17 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     except SitlError as exc:
         _eprint(f"error: {exc}")
         return EXIT_RUNTIME_ERROR
+    return _report_sitl(result, out_dir, args, setup)
+
+
+def _report_sitl(result: RunResult, out_dir: Path, args: argparse.Namespace, setup: Setup) -> int:
     report_run(result, out_dir, args, setup)
     if not args.json:  # --json: stdout is the JSON document alone
         print("  tlogs: " + ", ".join(result.summary.get("tlogs", [])) + "  (mavlogdump.py / MAVExplorer.py)")
     return EXIT_OK
 
 
-def _sitl_offboard(args: argparse.Namespace, setup: Any) -> int:
+def _sitl_offboard(args: argparse.Namespace, setup: Setup) -> int:
     from ycable.sitl import SitlError
     from ycable.sitl_offboard import run_sitl_offboard
 
@@ -474,10 +478,7 @@ def _sitl_offboard(args: argparse.Namespace, setup: Any) -> int:
     except SitlError as exc:
         _eprint(f"error: {exc}")
         return EXIT_RUNTIME_ERROR
-    report_run(result, out_dir, args, setup)
-    if not args.json:  # --json: stdout is the JSON document alone
-        print("  tlogs: " + ", ".join(result.summary.get("tlogs", [])) + "  (mavlogdump.py / MAVExplorer.py)")
-    return EXIT_OK
+    return _report_sitl(result, out_dir, args, setup)
 
 
 def register_sitl(sub: Any) -> None:

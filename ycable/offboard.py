@@ -73,6 +73,7 @@ class VehicleOptions:
     arm: bool = False
     gcs_url: str | None = None  # udpout:host:port of a ground station for this controller's own link
     exit_at_end: bool = False  # vehicle 1: hand back and stop when the mission's duration has elapsed
+    target_system: int | None = None  # the autopilot's system id (default: sitl.toml [mavlink] system_ids)
 
 
 class VehicleController:
@@ -137,6 +138,8 @@ class VehicleController:
             self.close()
             raise
         # --- state ---
+        self.sysid = opts.target_system or cfgs.sitl.system_ids[opts.instance]  # the vehicle to fly, never another
+        self._other_systems: set[int] = set()
         self.target: tuple[int, int] | None = None  # the autopilot's (system, component)
         self.armed = False
         self.custom_mode = 0
@@ -244,8 +247,8 @@ class VehicleController:
         if kind == "HEARTBEAT":
             self._on_heartbeat(m, src, now_s)
             return
-        if self.target is None or src[0] != self.target[0]:
-            return
+        if src != self.target:
+            return  # only the autopilot we fly: not another component or vehicle on the same link
         if kind == "LOCAL_POSITION_NED":
             self.tel.on_position(now_s, m.time_boot_ms * 1e-3, (m.x, m.y, m.z), (m.vx, m.vy, m.vz))
         elif kind == "ATTITUDE_QUATERNION":
@@ -267,6 +270,12 @@ class VehicleController:
         if m.autopilot == M.MAV_AUTOPILOT_INVALID or m.type in (M.MAV_TYPE_GCS, M.MAV_TYPE_ONBOARD_CONTROLLER):
             return
         if self.target is None:
+            if src[0] != self.sysid:
+                if src[0] not in self._other_systems:
+                    self._other_systems.add(src[0])
+                    log.warning("vehicle %d: ignoring autopilot system %d on %s (flying system %d)",
+                                self.vehicle_id, src[0], self.opts.vehicle_url, self.sysid)  # fmt: skip
+                return
             if m.autopilot != self.dialect.autopilot_id:
                 self.fatal = f"system {src[0]} runs MAV_AUTOPILOT {m.autopilot}, not {self.dialect.name}"
                 return
@@ -569,7 +578,7 @@ def run_controllers(
                     raise OffboardError(c.fatal)
                 if c.target is None and now_s > ocfg.heartbeat_wait_s:
                     raise OffboardError(f"vehicle {c.vehicle_id}: no autopilot HEARTBEAT on {c.opts.vehicle_url} "
-                                        f"within {ocfg.heartbeat_wait_s:g} s")  # fmt: skip
+                                        f"from system {c.sysid} within {ocfg.heartbeat_wait_s:g} s")  # fmt: skip
                 c.tick(now_s, speed)
             stopping = stopping_since is not None
             done = all((c.sup.phase == Phase.HANDED_BACK and c.sup.hold_confirmed) or (stopping and c.target is None)

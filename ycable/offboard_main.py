@@ -43,6 +43,15 @@ def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.Argument
     )
     ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
     ap.add_argument(
+        "--sysid",
+        type=int,
+        action="append",
+        default=None,
+        metavar="N",
+        help="the autopilot's MAVLink system id, per --instance (default: configs/sitl.toml "
+        "[mavlink] system_ids); HEARTBEATs of other systems on the link are ignored",
+    )
+    ap.add_argument(
         "--arm",
         action="store_true",
         help="arm the vehicle (only once both vehicles report healthy telemetry); "
@@ -89,6 +98,10 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("give one --vehicle per --instance, each instance once")
         if args.gcs is not None and len(args.gcs) != len(args.instance):
             raise ValueError("give one --gcs per --instance (or none)")
+        if args.sysid is not None and (
+            len(args.sysid) != len(args.instance) or not all(1 <= v <= 255 for v in args.sysid)
+        ):
+            raise ValueError("give one --sysid (1..255) per --instance (or none)")
         if not args.speed > 0:
             raise ValueError("--speed must be > 0")
         cfgs = load_run_configs(args.scenario, args.config_dir, args.duration, args.epsilon)
@@ -105,7 +118,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         for k, inst in enumerate(args.instance):
             opts = VehicleOptions(inst, args.vehicle[k], args.autopilot, args.arm,
-                                  args.gcs[k] if args.gcs else None, args.exit_at_end and inst == 0)  # fmt: skip
+                                  args.gcs[k] if args.gcs else None, args.exit_at_end and inst == 0,
+                                  args.sysid[k] if args.sysid else None)  # fmt: skip
             controllers.append(VehicleController(opts, cfgs, ocfg, out))
             log.info("vehicle %d: %s on %s, records in %s", inst + 1, args.autopilot, args.vehicle[k], out)
         return run_controllers(controllers, ocfg, args.speed)

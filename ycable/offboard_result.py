@@ -17,7 +17,8 @@ import numpy as np
 from flightstack.offboard_supervisor import Phase
 from ycable.offboard import PHASES, ROW
 from ycable.runconfig import RunConfigs
-from ycable.sim import RunInfo, RunResult, build_result
+from ycable.sim import RunResult, build_result
+from ycable.sitl import run_info
 
 ENGAGED = PHASES.index(Phase.ENGAGED)
 
@@ -48,19 +49,13 @@ def offboard_result(out: Path, cfgs: RunConfigs, wall_s: float) -> RunResult:
             raise ValueError("a controller has no row before the mission started")
         stack_rows.append(c[k, ROW:])
     rows[:, 0] -= t0
-    info = RunInfo(
-        scenario=cfgs.scenario,
-        vehicle=cfgs.vehicle,
-        gains=cfgs.gains,
-        ude_enabled=True,
-        plant_hz=float(pstats["plant_hz"]),
-        tension_min_n=float(pstats["tension_min_n"]),
-        slack_events=int(pstats["slack_events"]),
-        slack_time_s=float(pstats["slack_time_s"]),
-        peer_packets_missing=sum(int(v["peer_packets_missing"]) for v in vstats),
-        nan_rejects=sum(int(v["nan_rejects"]) for v in vstats),
-        wall_s=wall_s,
-        extra={
+    info = run_info(
+        cfgs,
+        pstats,
+        vstats,
+        True,
+        wall_s,
+        {
             "harness": "sitl-offboard",
             "plant_fault": pstats["plant_fault"],
             "handed_back_because": [v["handed_back_because"] for v in vstats],

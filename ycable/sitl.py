@@ -18,10 +18,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from ycable.runconfig import load_run_configs
+from ycable.runconfig import RunConfigs, load_run_configs
 from ycable.sim import RunInfo, RunResult, build_result
 from ycable.sitl_config import SitlConfig
 
@@ -194,17 +195,19 @@ def _watch(run: SitlRun) -> None:
         time.sleep(0.02)
 
 
-def _collect(run: SitlRun, cfgs: object, ude: bool) -> RunResult:
-    out = run.out_dir
-    plant_rows = np.load(out / "plant_rows.npy")
-    stack_rows = [np.load(out / f"vehicle{i}_rows.npy") for i in (1, 2)]
-    n = min(plant_rows.shape[0], *(r.shape[0] for r in stack_rows))
-    pstats = json.loads((out / "plant_stats.json").read_text())
-    vstats = [json.loads((out / f"vehicle{i}_stats.json").read_text()) for i in (1, 2)]
-    info = RunInfo(
-        scenario=cfgs.scenario,  # type: ignore[attr-defined]
-        vehicle=cfgs.vehicle,  # type: ignore[attr-defined]
-        gains=cfgs.gains,  # type: ignore[attr-defined]
+def run_info(
+    cfgs: RunConfigs,
+    pstats: dict[str, Any],
+    vstats: list[dict[str, Any]],
+    ude: bool,
+    wall_s: float,
+    extra: dict[str, object],
+) -> RunInfo:
+    """RunInfo of a multi-process run from the plant's and the controllers' stats files."""
+    return RunInfo(
+        scenario=cfgs.scenario,
+        vehicle=cfgs.vehicle,
+        gains=cfgs.gains,
         ude_enabled=ude,
         plant_hz=float(pstats["plant_hz"]),
         tension_min_n=float(pstats["tension_min_n"]),
@@ -212,8 +215,25 @@ def _collect(run: SitlRun, cfgs: object, ude: bool) -> RunResult:
         slack_time_s=float(pstats["slack_time_s"]),
         peer_packets_missing=sum(int(v["peer_packets_missing"]) for v in vstats),
         nan_rejects=sum(int(v["nan_rejects"]) for v in vstats),
-        wall_s=float(pstats["wall_s"]),
-        extra={
+        wall_s=wall_s,
+        extra=extra,
+    )  # fmt: skip
+
+
+def _collect(run: SitlRun, cfgs: RunConfigs, ude: bool) -> RunResult:
+    out = run.out_dir
+    plant_rows = np.load(out / "plant_rows.npy")
+    stack_rows = [np.load(out / f"vehicle{i}_rows.npy") for i in (1, 2)]
+    n = min(plant_rows.shape[0], *(r.shape[0] for r in stack_rows))
+    pstats = json.loads((out / "plant_stats.json").read_text())
+    vstats = [json.loads((out / f"vehicle{i}_stats.json").read_text()) for i in (1, 2)]
+    info = run_info(
+        cfgs,
+        pstats,
+        vstats,
+        ude,
+        float(pstats["wall_s"]),
+        {
             "harness": "sitl",
             "plant_fault": pstats["plant_fault"],
             "hil_rejected": pstats["hil_rejected"],

@@ -1,0 +1,54 @@
+"""Real processes for the integration tests: start them on free ports, stop them by their own pids."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from ycable.sitl import free_ports
+
+REPO = Path(__file__).resolve().parents[1]
+N_PORTS = 9  # sitl.toml's ports of one run (SitlConfig.all_ports)
+
+
+def stop(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> int:
+    """Ctrl-C (the processes' clean stop), then SIGKILL if it does not end in ``timeout_s``."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout_s)
+    return proc.returncode
+
+
+@dataclass
+class VehicleProcess:
+    proc: subprocess.Popen[bytes]
+    ports: list[int]
+    out: Path
+    stderr_path: Path
+
+    def log(self) -> str:
+        return self.stderr_path.read_text(errors="replace")[-3000:]
+
+
+@contextmanager
+def vehicle_mode_plant(tmp_path: Path, com_of_loss_t_s: float, duration_s: float = 120.0) -> Iterator[VehicleProcess]:
+    """``python -m sim_plant scenario1 --vehicle-mode`` on free ports, stopped whatever happens."""
+    ports = free_ports(N_PORTS)
+    out, stderr_path = tmp_path / "run", tmp_path / "plant.stderr.log"
+    argv = [sys.executable, "-m", "sim_plant", "scenario1", "--out", str(out), "--vehicle-mode", "--duration",
+            str(duration_s), "--com-of-loss-t", str(com_of_loss_t_s), "--ports", ",".join(map(str, ports))]  # fmt: skip
+    with stderr_path.open("wb") as err:
+        proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    try:
+        yield VehicleProcess(proc, ports, out, stderr_path)
+    finally:
+        stop(proc)
