@@ -67,3 +67,29 @@ def test_the_wrong_autopilot_is_refused(tmp_path: Path) -> None:
         assert "-> arm" not in proc.stderr and "-> offboard" not in proc.stderr  # nothing was commanded
     finally:
         stop(plant)
+
+
+def test_one_process_flies_both_vehicles(tmp_path: Path) -> None:
+    """`--instance 0 --vehicle A --instance 1 --vehicle B`: both controllers in one process, still peers
+    over Zenoh; with --exit-at-end it flies the mission, hands both back and exits 0 by itself."""
+    sitl = load_sitl().with_all_ports(free_ports(len(load_sitl().all_ports())))
+    ports = ",".join(map(str, sitl.all_ports()))
+    speed = "2"
+    plant = subprocess.Popen([sys.executable, "-m", "sim_plant", "scenario1", "--vehicle-mode", "--out",
+                              str(tmp_path / "plant"), "--ports", ports, "--duration", "90", "--speed", speed],
+                             cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             start_new_session=True)  # fmt: skip
+    try:
+        argv = [sys.executable, "-m", "ycable.offboard_main", "--arm", "--exit-at-end", "--duration", "12",
+                "--speed", speed, "--ports", ports, "--out", str(tmp_path / "out"),
+                "--instance", "0", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[0]}",
+                "--instance", "1", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[1]}"]  # fmt: skip
+        proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        err = proc.stderr
+        assert "vehicle 1: formation engaged: mission clock started" in err
+        assert "vehicle 1: handing back to the autopilot's hold: mission complete" in err
+        assert "vehicle 2: handing back to the autopilot's hold: peer handed its vehicle back" in err
+        assert err.count("the autopilot holds") == 2
+    finally:
+        stop(plant)

@@ -8,6 +8,7 @@ telemetry can be cut while its commands still get through (a one-way radio fade)
 from __future__ import annotations
 
 import json
+import math
 import re
 import signal
 import socket
@@ -19,6 +20,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pytest
 from processes import stop
 from pymavlink.dialects.v20 import common as mavlink
@@ -69,6 +71,11 @@ class UdpRelay(threading.Thread):
                 continue
             if self.vehicle is not None:
                 self.vehicle_side.sendto(data, self.vehicle)
+
+    def inject(self, msg: mavlink.MAVLink_message, sysid: int = 1) -> None:
+        """A forged message to the controller, from the vehicle's system and address (a corrupted link)."""
+        mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
+        self.controller_side.sendto(msg.pack(mav), self.controller)
 
     def stop(self) -> None:
         self.running = False
@@ -271,3 +278,49 @@ def test_safety_limits_are_live_mavlink_parameters(formation: Formation) -> None
     send(mavlink.MAVLink_param_set_message(sysid, compid, b"OFB_XY_VEL_MAX", 0.05, mavlink.MAV_PARAM_TYPE_REAL32))
     assert _param_value(gcs, "OFB_XY_VEL_MAX") == pytest.approx(cfg.vel_xy_max_m_s)  # below its range
     assert "Traceback" not in formation.log("offboard1")
+
+
+def _setpoints(tlog: Path) -> list[mavlink.MAVLink_message]:
+    from pymavlink import mavutil
+
+    mlog = mavutil.mavlink_connection(str(tlog))
+    out = []
+    while (m := mlog.recv_match(type="SET_ATTITUDE_TARGET")) is not None:
+        out.append(m)
+    return out
+
+
+def test_corrupt_telemetry_never_reaches_a_setpoint(formation: Formation) -> None:
+    """NaN, a non-unit quaternion and position jumps on the live link: rejected one by one, the formation
+    flies on with finite, in-limit setpoints; a burst of jumps (an estimator reset) hands back."""
+    cfg = load_offboard()
+    relay = formation.relay
+    assert relay is not None
+    nan = math.nan
+    t_ms = 0
+    for _ in range(3):
+        relay.inject(mavlink.MAVLink_local_position_ned_message(t_ms, nan, 0.0, -1.0, 0.0, 0.0, 0.0))
+        relay.inject(mavlink.MAVLink_attitude_quaternion_message(t_ms, nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        relay.inject(mavlink.MAVLink_attitude_quaternion_message(t_ms, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        relay.inject(mavlink.MAVLink_local_position_ned_message(t_ms, 5.0, 0.0, -1.0, 0.0, 0.0, 0.0))  # a jump
+        time.sleep(0.3)
+    time.sleep(1.0)
+    assert "handing back" not in formation.log("offboard1")  # single bad samples are not a reason to stop
+    for _ in range(cfg.max_bad_samples + 1):  # a burst: the estimate jumped and stays there
+        relay.inject(mavlink.MAVLink_local_position_ned_message(t_ms, 5.0, 0.0, -1.0, 0.0, 0.0, 0.0))
+    formation.wait_for("offboard1", "handing back to the autopilot's hold: telemetry: .* bad position samples", 2.0)
+    v1, v2 = _vehicles(formation)
+    assert v1["mode"] == v2["mode"] == "AUTO.LOITER"
+    stats = json.loads((formation.out / "offboard1_stats.json").read_text())
+    tel = stats["telemetry"]
+    assert tel["non_finite"] >= 6 and tel["bad_quaternion"] >= 3 and tel["jump"] >= 3 + cfg.max_bad_samples
+    assert stats["fallback_setpoints"] == 0
+    sps = _setpoints(formation.out / "offboard1_vehicle.tlog")
+    assert len(sps) > 100
+    for m in sps:
+        q = np.array(m.q, dtype=float)
+        assert np.all(np.isfinite(q)) and abs(np.linalg.norm(q) - 1.0) < 1e-6
+        assert math.isfinite(m.thrust) and cfg.thrust_min - 1e-6 <= m.thrust <= cfg.thrust_max + 1e-6
+        w, x, y, z = q
+        tilt = math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y))))  # angle of the body z axis
+        assert tilt <= cfg.tilt_max_rad + 1e-6
