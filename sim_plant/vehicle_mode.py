@@ -153,7 +153,7 @@ class VehicleModeServer:
             "wall_s": wall_s,
             "boot_time_s": self.t_boot_s,
             "physics_start_s": self.physics_start_s,
-            "tension_min_n": p.min_tension_n,
+            "tension_min_n": p.min_tension_n if math.isfinite(p.min_tension_n) else None,  # None: never flew
             "slack_events": p.slack_events,
             "slack_time_s": p.slack_time_s,
             "plant_hz": 1.0 / p.dt_s,

@@ -111,6 +111,9 @@ class VehicleController:
                 ocfg.tilt_max_rad, ocfg.thrust_min, ocfg.thrust_max, ocfg.hover_thrust_for(cfgs.vehicle), meaning,
                 ocfg.climb_rate_up_m_s, ocfg.climb_rate_down_m_s,
             )  # fmt: skip
+            origin = "configs/offboard.toml" if ocfg.hover_thrust is not None else "the vehicle model (vehicle.toml)"
+            log.info("vehicle %d: hover thrust %.3f from %s, thrust meaning %s", self.vehicle_id,
+                     self.limits.hover_thrust, origin, meaning)  # fmt: skip
             self.kz = gains.channels["z"].kp / gains.channels["z"].kd  # climb-rate meaning: first-order z loop
             if meaning == THRUST_CLIMB_RATE:
                 self.fs.close_by_autopilot(XI_CHANNELS.index("z"))  # the autopilot flies the climb rate

@@ -9,6 +9,7 @@ same as ``ycable sim``'s, plus one .tlog per flight-stack HIL link and each proc
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -210,7 +211,7 @@ def run_info(
         gains=cfgs.gains,
         ude_enabled=ude,
         plant_hz=float(pstats["plant_hz"]),
-        tension_min_n=float(pstats["tension_min_n"]),
+        tension_min_n=math.nan if pstats["tension_min_n"] is None else float(pstats["tension_min_n"]),
         slack_events=int(pstats["slack_events"]),
         slack_time_s=float(pstats["slack_time_s"]),
         peer_packets_missing=sum(int(v["peer_packets_missing"]) for v in vstats),
