@@ -93,6 +93,7 @@ class FlightStack:
         self.peer_missing = 0
         self.nan_rejects = 0
         self.ude_xi_mask = np.ones(4)  # 0 for a channel whose loop the autopilot closes (no UDE there)
+        self._ude_masked = False
         # --- per-tick values, kept for telemetry ---
         self.xi = np.zeros(4)
         self.xi_dot = np.zeros(4)
@@ -202,8 +203,6 @@ class FlightStack:
         ArduPilot's climb-rate thrust), so an estimate of what our command did not do would only wind up."""
         self.ude_xi_mask[channel] = 0.0
         self._ude_masked = True
-
-    _ude_masked = False
 
     def position_step(self, meas: Measurements) -> bool:
         """One position tick without the attitude loop, for an autopilot that flies attitude itself.

@@ -365,3 +365,23 @@ def test_property_covers_the_fallback_and_the_limits() -> None:
     pipe2.run(("good", (0.0, 0.0, 0.0), (4.0, -4.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, 0.0)))
     assert pipe2.sp.tilt_limited  # 4 m/s against a hold: the cone limit is active
     assert ATTITUDE in pipe2.tel.requested_hz and POSITION in pipe2.tel.requested_hz
+
+
+def test_a_channel_the_autopilot_closes_has_no_ude() -> None:
+    """ArduPilot's climb-rate thrust: the vertical loop is the autopilot's, so the z UDE must not estimate
+    (it would integrate the gap between our z command and what was flown) while x and y keep theirs."""
+    masked, _, _ = flight_stack(2)
+    plain, _, _ = flight_stack(2)
+    masked.close_by_autopilot(3)
+    meas = Measurements()
+    meas.pos_ned_m[:] = (0.0, -1.0, -1.0)
+    for fs in (masked, plain):
+        fs.reset(meas)
+    for k in range(200):  # the vehicle sinks and drifts east although nothing commands it
+        meas.t_s = (k + 1) * DT
+        meas.vel_ned_m_s[:] = (0.0, 0.05 * k * DT, 0.1 * k * DT)
+        for fs in (masked, plain):
+            assert fs.position_step(meas)
+    assert masked.f_hat_xi[3] == 0.0 and abs(plain.f_hat_xi[3]) > 0.05
+    assert masked.f_hat_xi[2] == pytest.approx(plain.f_hat_xi[2]) and abs(plain.f_hat_xi[2]) > 0.02
+    np.testing.assert_allclose(masked.u_xi[3], masked.u_t[3] + masked.u_c[3])
