@@ -134,7 +134,7 @@ class VehicleController:
                 self._offboard_params()
                 self.gcs = GcsLink(self.fs, self.params, cfgs.sitl.system_ids[opts.instance], ocfg.component_id,
                                    gcs_addr=(host, port), bind=("0.0.0.0", 0), on_command=self._on_gcs_command,
-                                   in_air=lambda: True, armed=False,
+                                   in_air=lambda: True, armed=False, rates_hz=dict(cfgs.sitl.gcs_streams_hz),
                                    tlog=TlogWriter(out_dir / f"offboard{self.vehicle_id}_gcs.tlog"),
                                    tlog_epoch_us=EPOCH_US)  # fmt: skip
         except BaseException:
