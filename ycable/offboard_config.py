@@ -78,6 +78,8 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
     hover_raw = thr._get("hover_thrust", "model")
     if hover_raw == "model":
         hover: float | None = None
+    elif isinstance(hover_raw, (str, bool)):
+        raise thr.error("hover_thrust", f'must be a number in (0, 1) or "model", got {hover_raw!r}')
     else:
         hover = thr.number("hover_thrust", gt=0, lt=1)
     comp = _integer(link, "component_id", 1, 255)
