@@ -154,3 +154,21 @@ def test_ardupilot_dialect_on_the_wire(ardupilot_dir: Path) -> None:
     assert np.all((th >= 0) & (th <= 1))
     assert abs(np.median(th) - 0.5) < 0.05  # mostly "hold altitude" or a gentle climb
     assert th.max() > 0.55  # the climb was asked for
+
+
+def test_plot_from_the_controllers_ground_station_tlogs(run_dir: Path) -> None:
+    """A real flight has no simulator truth: `ycable plot --from-tlog` takes L from the two positions."""
+    from ycable.tlog_result import find_tlogs, result_from_tlogs
+
+    tlogs = find_tlogs(run_dir)
+    assert [p.name for p in tlogs] == ["offboard1_gcs.tlog", "offboard2_gcs.tlog"]
+    r = result_from_tlogs(tlogs)
+    L, L_d = r.col("L_m"), r.col("L_d_m")
+    ok = np.isfinite(L) & np.isfinite(L_d)
+    assert ok.sum() > 500
+    assert abs(L[ok][-1] - 0.5) < 0.01 and abs(L_d[ok][-1] - 0.5) < 1e-6  # the shrunk formation, from telemetry
+    out = run_dir.parent / "tlog_figures"
+    proc = subprocess.run([sys.executable, "-m", "ycable.cli", "plot", str(run_dir), "--from-tlog", "--out", str(out)],
+                          cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert (out / "fig_formation.png").stat().st_size > 10_000

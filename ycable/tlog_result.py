@@ -41,6 +41,8 @@ def _series(paths: list[Path]) -> dict[str, list[tuple[float, float]]]:
             q = f"q{sysid}"
             kind = m.get_type()
             if kind == "LOCAL_POSITION_NED":
+                if sysid == 1:
+                    out["t_pos"].append((t, t))  # the time base when no formation truth is in the log
                 for axis, v in (("x", m.x), ("y", m.y), ("z", m.z)):
                     out[f"{q}_{axis}_m"].append((t, v))
                 for axis, v in (("vx", m.vx), ("vy", m.vy), ("vz", m.vz)):
@@ -68,9 +70,10 @@ def _series(paths: list[Path]) -> dict[str, list[tuple[float, float]]]:
 def result_from_tlogs(paths: list[Path]) -> RunResult:
     """A RunResult whose columns are filled from the logs (NaN where they carry nothing)."""
     series = _series(paths)
-    if not series.get("t_s"):
-        raise ValueError(f"{', '.join(map(str, paths))}: no formation telemetry (NAMED_VALUE_FLOAT 'L') from vehicle 1")
-    t = np.array(sorted({ts for ts, _ in series["t_s"]}))
+    base = series.get("t_s") or series.get("t_pos")  # a real flight's log has positions, no truth
+    if not base:
+        raise ValueError(f"{', '.join(map(str, paths))}: neither formation telemetry nor positions from vehicle 1")
+    t = np.array(sorted({ts for ts, _ in base}))
     data = np.full((t.size, len(COLUMNS)), np.nan)
     for j, name in enumerate(COLUMNS):
         pts = series.get(name)
@@ -83,14 +86,19 @@ def result_from_tlogs(paths: list[Path]) -> RunResult:
         ok = idx >= 0
         data[ok, j] = vs[idx[ok]]
     data[:, 0] = t - t[0]
+    L = COLUMNS.index("L_m")
+    if np.isnan(data[:, L]).all():  # no simulator truth: the formation size the positions give
+        p1 = data[:, [COLUMNS.index(f"q1_{a}_m") for a in "xyz"]]
+        p2 = data[:, [COLUMNS.index(f"q2_{a}_m") for a in "xyz"]]
+        data[:, L] = np.linalg.norm(p1 - p2, axis=1)
     return RunResult(list(COLUMNS), data, {"source": [str(p) for p in paths]})
 
 
 def find_tlogs(path: Path) -> list[Path]:
-    """A .tlog itself, or a run folder's ground-station tlogs (vehicle*_gcs.tlog)."""
+    """A .tlog itself, or a run folder's ground-station tlogs (SITL vehicle*_gcs.tlog, offboard*_gcs.tlog)."""
     if path.is_file():
         return [path]
-    found = sorted(path.glob("vehicle*_gcs.tlog"))
+    found = sorted(path.glob("vehicle*_gcs.tlog")) or sorted(path.glob("offboard*_gcs.tlog"))
     if not found:
-        raise ValueError(f"{path}: no vehicle*_gcs.tlog in this folder")
+        raise ValueError(f"{path}: no vehicle*_gcs.tlog or offboard*_gcs.tlog in this folder")
     return found
