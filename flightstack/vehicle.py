@@ -13,13 +13,12 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg
 
 from flightstack import laws
+from flightstack.loop_gains import Airframe, loop_gains, zoh
 from flightstack.peer import PeerLink, PeerPacket
 from flightstack.trajectory import CH_L, CH_X, CH_Y, CH_YAW, CH_Z, Trajectory
-from ycable.airframe import allocation_matrix
-from ycable.config import ETA_CHANNELS, XI_CHANNELS, Gains, VehicleParams
+from ycable.config import Gains, VehicleParams
 
 log = logging.getLogger(__name__)
 
@@ -33,16 +32,6 @@ class Measurements:
     vel_ned_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
     euler_rad: np.ndarray = field(default_factory=lambda: np.zeros(3))  # phi, theta, psi (ZYX)
     omega_b_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
-
-
-def zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact zero-order-hold discretisation of x' = a x + b u."""
-    n, m = a.shape[0], b.shape[1]
-    big = np.zeros((n + m, n + m))
-    big[:n, :n] = a
-    big[:n, n:] = b
-    e = scipy.linalg.expm(big * dt)
-    return e[:n, :n].copy(), e[:n, n:].copy()
 
 
 class FlightStack:
@@ -71,12 +60,9 @@ class FlightStack:
         self.ratio = int(round(gains.attitude_hz / gains.position_hz))
         self.dt_att_s = 1.0 / gains.attitude_hz
         self.dt_pos_s = 1.0 / gains.position_hz
-        self.mass = vehicle.mass_kg
-        self.g = vehicle.gravity_m_s2
-        self.inertia = np.array(vehicle.inertia_kg_m2)
-        self.alloc_inv = np.linalg.inv(allocation_matrix(vehicle.rotor))
-        self.rotor_thrust_max = vehicle.rotor.max_rotor_thrust_n
-        self.ideal = vehicle.rotor.ideal
+        af = Airframe.of(vehicle)
+        self.mass, self.g, self.inertia, self.alloc_inv = af.mass_kg, af.gravity_m_s2, af.inertia, af.alloc_inv
+        self.rotor_thrust_max, self.ideal = af.rotor_thrust_max_n, af.ideal
         self.apply_gains(gains)
 
         # --- state (all of it) ---
@@ -124,29 +110,19 @@ class FlightStack:
         """Load gains (at construction, or live: UDE integrals are rescaled so f_hat does not jump)."""
         if (gains.attitude_hz, gains.position_hz) != (1.0 / self.dt_att_s, 1.0 / self.dt_pos_s):
             raise ValueError("loop rates cannot change while the flight stack runs")
-        ch = gains.channels
         self.gains = gains
-        self.kp_xi = np.array([ch[c].kp for c in XI_CHANNELS])
-        self.kd_xi = np.array([ch[c].kd for c in XI_CHANNELS])
-        self.alpha = np.array([ch[c].alpha for c in XI_CHANNELS])
-        self.beta = np.array([ch[c].beta for c in XI_CHANNELS])
-        self.kp_eta = np.array([ch[c].kp for c in ETA_CHANNELS])
-        self.kd_eta = np.array([ch[c].kd for c in ETA_CHANNELS])
-        new_t_xi = np.array([gains.ude_time_constant(c) for c in XI_CHANNELS])
-        new_t_eta = np.array([gains.ude_time_constant(c) for c in ETA_CHANNELS])
+        lg = loop_gains(gains, self.vehicle, self.dt_att_s)
+        self.kp_xi, self.kd_xi, self.alpha, self.beta = lg.kp_xi, lg.kd_xi, lg.alpha, lg.beta
+        self.kp_eta, self.kd_eta = lg.kp_eta, lg.kd_eta
+        new_t_xi, new_t_eta = lg.t_xi, lg.t_eta
         if hasattr(self, "t_xi"):
             # bumpless: shift the integrals so that T f_hat = rate - rate0 - int continues from T_new f_hat
             self.ude_xi_int += (self.t_xi - new_t_xi) * self.f_hat_xi
             self.ude_eta_int += (self.t_eta - new_t_eta) * self.f_hat_eta
         self.t_xi = new_t_xi
         self.t_eta = new_t_eta
-        self.thrust_min = gains.min_thrust_ratio * self.vehicle.max_thrust_n
-        self.thrust_max = gains.max_thrust_ratio * self.vehicle.max_thrust_n
-        self.max_tilt = gains.max_tilt_rad
-        w, z = gains.att_ref_freq_rad_s, gains.att_ref_damping
-        self.filt_w2, self.filt_2zw = w * w, 2.0 * z * w
-        ad, bd = zoh(np.array([[0.0, 1.0], [-w * w, -2 * z * w]]), np.array([[0.0], [w * w]]), self.dt_att_s)
-        self.filt_ad, self.filt_bd = ad, bd[:, 0].copy()
+        self.thrust_min, self.thrust_max, self.max_tilt = lg.thrust_min_n, lg.thrust_max_n, lg.max_tilt_rad
+        self.filt_w2, self.filt_2zw, self.filt_ad, self.filt_bd = lg.filt_w2, lg.filt_2zw, lg.filt_ad, lg.filt_bd
         l1, l2 = gains.observer_l1, gains.observer_l2
         self.lso_ad, self.lso_bd = zoh(
             np.array([[-l1, 1.0], [-l2, 0.0]]), np.array([[l1, 0.0], [l2, 1.0]]), self.dt_pos_s

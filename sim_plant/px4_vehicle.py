@@ -60,10 +60,9 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack import laws
-from flightstack.vehicle import zoh
+from flightstack.loop_gains import Airframe, loop_gains
 from sim_plant.plant import Plant
-from ycable.airframe import allocation_matrix
-from ycable.config import ETA_CHANNELS, XI_CHANNELS, Gains, VehicleParams
+from ycable.config import Gains, VehicleParams
 from ycable.kinematics import euler_from_quat, quat_from_euler
 
 log = logging.getLogger(__name__)
@@ -234,28 +233,16 @@ class Px4Vehicle:
         self._reply_to: Address | None = None
 
         # --- controller: constants (the FlightStack's, from the same configs) ---
-        ch = gains.channels
         self.dt_s = 1.0 / gains.attitude_hz
-        self.mass = vehicle_params.mass_kg
-        self.g = vehicle_params.gravity_m_s2
+        af = Airframe.of(vehicle_params)
+        self.mass, self.g, self.inertia, self.alloc_inv = af.mass_kg, af.gravity_m_s2, af.inertia, af.alloc_inv
+        self.rotor_thrust_max, self.ideal = af.rotor_thrust_max_n, af.ideal
         self.max_thrust_n = vehicle_params.max_thrust_n
-        self.inertia = np.array(vehicle_params.inertia_kg_m2, dtype=float)
-        self.alloc_inv = np.linalg.inv(allocation_matrix(vehicle_params.rotor))
-        self.rotor_thrust_max = vehicle_params.rotor.max_rotor_thrust_n
-        self.ideal = vehicle_params.rotor.ideal
-        self.kp_xi = np.array([ch[c].kp for c in XI_CHANNELS])
-        self.kd_xi = np.array([ch[c].kd for c in XI_CHANNELS])
-        self.kp_eta = np.array([ch[c].kp for c in ETA_CHANNELS])
-        self.kd_eta = np.array([ch[c].kd for c in ETA_CHANNELS])
-        self.t_xi = np.array([gains.ude_time_constant(c) for c in XI_CHANNELS])
-        self.t_eta = np.array([gains.ude_time_constant(c) for c in ETA_CHANNELS])
-        self.thrust_min_n = gains.min_thrust_ratio * self.max_thrust_n
-        self.thrust_max_n = gains.max_thrust_ratio * self.max_thrust_n
-        self.max_tilt = gains.max_tilt_rad
-        w, z = gains.att_ref_freq_rad_s, gains.att_ref_damping
-        self.filt_w2, self.filt_2zw = w * w, 2.0 * z * w
-        ad, bd = zoh(np.array([[0.0, 1.0], [-w * w, -2 * z * w]]), np.array([[0.0], [w * w]]), self.dt_s)
-        self.filt_ad, self.filt_bd = ad, bd[:, 0].copy()
+        lg = loop_gains(gains, vehicle_params, self.dt_s)
+        self.kp_xi, self.kd_xi, self.kp_eta, self.kd_eta = lg.kp_xi, lg.kd_xi, lg.kp_eta, lg.kd_eta
+        self.t_xi, self.t_eta = lg.t_xi, lg.t_eta
+        self.thrust_min_n, self.thrust_max_n, self.max_tilt = lg.thrust_min_n, lg.thrust_max_n, lg.max_tilt_rad
+        self.filt_w2, self.filt_2zw, self.filt_ad, self.filt_bd = lg.filt_w2, lg.filt_2zw, lg.filt_ad, lg.filt_bd
 
         # --- controller: state ---
         self.pos = np.zeros(3)
