@@ -7,7 +7,9 @@ health verdict per tick. Checks:
 * a sample with a NaN/inf, or a quaternion far from unit norm, is rejected (the last good one stays);
 * a position further than ``max_jump_m`` from the last good one advanced by its velocity is
   rejected as a jump; ``max_bad`` rejections in a row make the stream unhealthy (an estimator reset
-  or a glitching source: not something to fly a formation on) until good samples return;
+  or a glitching source: not something to fly a formation on). The verdict is latched for
+  ``stale_timeout_s`` after the run's last bad sample: a burst that arrives and ends between two
+  control ticks (a buffered serial link) is still seen by the next tick's ``health``;
 * staleness: no accepted position or attitude for ``stale_timeout_s`` (receive time);
 * rate: each requested stream must deliver at least ``min_rate_fraction`` of its requested rate over
   the last ``rate_window_s`` (checked once a full window has passed since its first sample).
@@ -58,6 +60,7 @@ class TelemetryMonitor:
         self.att_rx_s = -math.inf
         self.pos_boot_s = math.nan  # the vehicle's time_boot of the last accepted position
         self.bad_in_row = {"position": 0, "attitude": 0}  # consecutive rejections per kind of sample
+        self._bad_run: dict[str, tuple[int, float]] = {}  # kind -> (length, rx time of its last sample)
         self.counts = dict.fromkeys(("accepted", "non_finite", "bad_quaternion", "jump", "bad_frame"), 0)
         self._arrivals: dict[str, deque[float]] = {name: deque() for name in (POSITION, ATTITUDE, ODOMETRY)}
         self._first_rx: dict[str, float] = {}
@@ -107,9 +110,9 @@ class TelemetryMonitor:
             return False, "no position" if self.pos_rx_s == -math.inf else "position stale"
         if now_s - self.att_rx_s > self.stale_timeout_s:
             return False, "no attitude" if self.att_rx_s == -math.inf else "attitude stale"
-        for kind, n in self.bad_in_row.items():
-            if n >= self.max_bad:
-                return False, f"{n} bad {kind} samples in a row"
+        for kind, (n, last_rx_s) in self._bad_run.items():
+            if self.bad_in_row[kind] >= self.max_bad or now_s - last_rx_s <= self.stale_timeout_s:
+                return False, f"{max(n, self.bad_in_row[kind])} bad {kind} samples in a row"
         for name, hz in self.requested_hz.items():
             rate = self.rate_hz(name, now_s)
             if rate is not None and rate < self.min_rate_fraction * hz:
@@ -143,9 +146,11 @@ class TelemetryMonitor:
         while q and q[0] < rx_s - self.rate_window_s:
             q.popleft()
 
-    def _reject(self, kind: str, why: str) -> bool:
+    def _reject(self, kind: str, why: str, rx_s: float) -> bool:
         self.counts[why] += 1
-        self.bad_in_row[kind] += 1
+        n = self.bad_in_row[kind] = self.bad_in_row[kind] + 1
+        if n >= self.max_bad:
+            self._bad_run[kind] = (n, rx_s)  # latched: see the module docstring
         return False
 
     def _accept(self, kind: str) -> bool:
@@ -155,12 +160,12 @@ class TelemetryMonitor:
 
     def _position(self, rx_s: float, boot_s: float, pos: tuple[float, ...], vel: tuple[float, ...]) -> bool:
         if len(pos) != 3 or len(vel) != 3 or not all(math.isfinite(v) for v in (*pos, *vel)):
-            return self._reject("position", "non_finite")
+            return self._reject("position", "non_finite", rx_s)
         p = np.array(pos, dtype=float)
         if self.pos_rx_s > -math.inf and self.bad_in_row["position"] < self.max_bad:
             predicted = self.pos_ned_m + self.vel_ned_m_s * max(0.0, rx_s - self.pos_rx_s)
             if float(np.linalg.norm(p - predicted)) > self.max_jump_m:
-                return self._reject("position", "jump")
+                return self._reject("position", "jump", rx_s)
         # after max_bad rejections in a row the new value is taken as the new baseline (an estimator
         # reset); health() stayed false meanwhile, so the supervisor has already handed back
         self.pos_ned_m[:] = p
@@ -171,10 +176,10 @@ class TelemetryMonitor:
 
     def _attitude(self, rx_s: float, q: tuple[float, ...], rates: tuple[float, ...]) -> bool:
         if len(q) != 4 or len(rates) != 3 or not all(math.isfinite(v) for v in (*q, *rates)):
-            return self._reject("attitude", "non_finite")
+            return self._reject("attitude", "non_finite", rx_s)
         n = math.sqrt(sum(v * v for v in q))
         if abs(n - 1.0) > QUAT_NORM_TOL:
-            return self._reject("attitude", "bad_quaternion")
+            return self._reject("attitude", "bad_quaternion", rx_s)
         self.euler_rad[:] = euler_from_quat(*q)
         self.omega_b_rad_s[:] = rates
         self.att_rx_s = rx_s

@@ -98,6 +98,7 @@ class VehicleModeServer:
         self.t_boot_s = 0.0
         self.physics_start_s: float | None = None
         self.late_events = 0
+        self.max_behind_wall_s = 0.0  # worst lateness of the loop against the wall clock (a stalled host shows here)
 
     def run(self) -> dict[str, object]:
         """Loop until SIGTERM/SIGINT, a plant fault or ``max_duration_s``; writes rows and stats."""
@@ -137,7 +138,9 @@ class VehicleModeServer:
                 if delay > 0:
                     time.sleep(delay)
                     late = False
-                elif -delay > LATE_WARN_S and not late:
+                    continue
+                self.max_behind_wall_s = max(self.max_behind_wall_s, -delay)
+                if -delay > LATE_WARN_S and not late:
                     late = True
                     self.late_events += 1
                     log.warning("plant loop %.2f s behind the wall clock at t=%.2f s", -delay, self.t_boot_s)
@@ -159,6 +162,7 @@ class VehicleModeServer:
             "plant_hz": 1.0 / p.dt_s,
             "plant_fault": self.fault,
             "late_events": self.late_events,
+            "max_behind_wall_s": self.max_behind_wall_s,
             "vehicles": [{"sysid": v.sysid, "mode": v.mode_name, "armed": v.armed, **v.stats} for v in self.vehicles],
         }
         (self.out_dir / "plant_stats.json").write_text(json.dumps(stats, indent=2))

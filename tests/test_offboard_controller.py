@@ -356,7 +356,9 @@ def test_property_covers_the_fallback_and_the_limits() -> None:
     for _ in range(5):
         pipe.good(np.zeros(3), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
         pipe.tick()
-    pipe.run(("jump", 1e300, 8))  # the estimator reset is accepted as the new baseline after max_bad
+    # the estimator reset is the new baseline after max_bad samples, and flown once the glitch verdict
+    # (latched for stale_timeout_s) has expired
+    pipe.run(("jump", 1e300, 8 + int(pipe.tel.stale_timeout_s / DT)))
     assert pipe.tel.pos_ned_m[0] == pytest.approx(1e300)
     assert pipe.sp.tilt_limited or pipe.sp.thrust_limited or pipe.sp.fallback
     pipe2 = Pipeline(2, THRUST_PX4)

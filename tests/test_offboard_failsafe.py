@@ -36,7 +36,8 @@ POLL_S = 0.01
 
 
 class UdpRelay(threading.Thread):
-    """Forwards datagrams between a vehicle and its controller; ``cut_telemetry`` drops vehicle -> controller."""
+    """Forwards datagrams between a vehicle and its controller; ``cut_telemetry`` drops vehicle -> controller,
+    ``position_offset_m`` shifts every LOCAL_POSITION_NED's x on its way (an estimator reset)."""
 
     def __init__(self, listen_port: int, controller_port: int) -> None:
         super().__init__(daemon=True)
@@ -49,6 +50,9 @@ class UdpRelay(threading.Thread):
         self.controller = (HOST, controller_port)
         self.vehicle: tuple[str, int] | None = None
         self.cut_telemetry = False
+        self.position_offset_m = 0.0
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
         self.running = True
         self.back = threading.Thread(target=self._controller_to_vehicle, daemon=True)
 
@@ -60,8 +64,20 @@ class UdpRelay(threading.Thread):
             except (TimeoutError, OSError):
                 continue
             self.vehicle = addr
+            if self.position_offset_m:
+                data = self._shift_positions(data)
             if not self.cut_telemetry:
                 self.controller_side.sendto(data, self.controller)
+
+    def _shift_positions(self, data: bytes) -> bytes:
+        out = b""
+        for m in self._parser.parse_buffer(data) or []:
+            if m.get_type() == "LOCAL_POSITION_NED":
+                m.x += self.position_offset_m
+            mav = mavlink.MAVLink(None, srcSystem=m.get_srcSystem(), srcComponent=m.get_srcComponent())
+            mav.seq = m.get_seq()
+            out += m.pack(mav)
+        return out
 
     def _controller_to_vehicle(self) -> None:
         while self.running:
@@ -292,7 +308,7 @@ def _setpoints(tlog: Path) -> list[mavlink.MAVLink_message]:
 
 def test_corrupt_telemetry_never_reaches_a_setpoint(formation: Formation) -> None:
     """NaN, a non-unit quaternion and position jumps on the live link: rejected one by one, the formation
-    flies on with finite, in-limit setpoints; a burst of jumps (an estimator reset) hands back."""
+    flies on with finite, in-limit setpoints; an estimator reset (every later position 5 m off) hands back."""
     cfg = load_offboard()
     relay = formation.relay
     assert relay is not None
@@ -306,8 +322,7 @@ def test_corrupt_telemetry_never_reaches_a_setpoint(formation: Formation) -> Non
         time.sleep(0.3)
     time.sleep(1.0)
     assert "handing back" not in formation.log("offboard1")  # single bad samples are not a reason to stop
-    for _ in range(cfg.max_bad_samples + 1):  # a burst: the estimate jumped and stays there
-        relay.inject(mavlink.MAVLink_local_position_ned_message(t_ms, 5.0, 0.0, -1.0, 0.0, 0.0, 0.0))
+    relay.position_offset_m = 5.0  # the estimate jumped and stays there
     formation.wait_for("offboard1", "handing back to the autopilot's hold: telemetry: .* bad position samples", 2.0)
     v1, v2 = _vehicles(formation)
     assert v1["mode"] == v2["mode"] == "AUTO.LOITER"

@@ -2,7 +2,9 @@
 
 The plant runs in vehicle mode (two PX4-like vehicles on their offboard ports), one `ycable offboard`
 per vehicle arms it, streams setpoints, switches it to OFFBOARD, flies the whole of scenario 1 with
-its peer and hands back to hold at the end. Run at 2x real time to keep the suite short.
+its peer and hands back to hold at the end. Run in real time: the controllers' timeouts are in vehicle
+time, and at 2x the 0.3 s stale-telemetry timeout was 150 ms of wall time, which a 161 ms stall of this
+2-core VM once exceeded (summary.json's max_loop_late_wall_s shows such stalls).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from pymavlink import mavutil
 from ycable.offboard_config import load_offboard
 
 REPO = Path(__file__).resolve().parents[1]
-SPEED = 2.0
+SPEED = 1.0
 SETTLE_S = 10.0  # scenario 1 hovers for its first 10 s: the UDE converges from zero while the formation holds
 
 
@@ -47,7 +49,8 @@ def test_scenario1_flies_end_to_end_within_the_formation_error(run_dir: Path) ->
     s = summary(run_dir)
     ts = series(run_dir)
     t, err = ts["t_s"], ts["L_m"] - ts["L_d_m"]
-    assert t[-1] > 79.0  # the whole 80 s mission, in mission time
+    why = f"handed back: {s['handed_back_because']}, loops late (wall s): {s['max_loop_late_wall_s']}"
+    assert t[-1] > 79.0, why  # the whole 80 s mission, in mission time
     settled = np.abs(err[t >= SETTLE_S]).max()
     final_mm = float(s["formation_size_error_final_m"]) * 1e3
     print(f"offboard scenario 1: formation error max {s['formation_size_error_max_m']:.4f} m, "
@@ -65,7 +68,7 @@ def test_scenario1_flies_end_to_end_within_the_formation_error(run_dir: Path) ->
 
 def test_both_vehicles_end_in_the_autopilots_hold(run_dir: Path) -> None:
     s = summary(run_dir)
-    assert s["handed_back_because"] == ["mission complete", "peer handed its vehicle back"]
+    assert s["handed_back_because"] == ["mission complete", "peer handed its vehicle back"], s["max_loop_late_wall_s"]
     plant = json.loads((run_dir / "plant_stats.json").read_text())
     for v in plant["vehicles"]:
         assert v["mode"] == "AUTO.LOITER" and v["armed"]
@@ -127,7 +130,7 @@ def test_ardupilot_climb_rate_path_flies_the_climb_within_the_formation_error(ar
     assert t[-1] > AP_DURATION_S - 1.0
     assert ts["q1_z_m"][-1] < -3.9  # the 3 m climb was flown, through ArduPilot's climb-rate meaning
     assert settled < 0.005
-    assert s["handed_back_because"] == ["mission complete", "peer handed its vehicle back"]
+    assert s["handed_back_because"] == ["mission complete", "peer handed its vehicle back"], s["max_loop_late_wall_s"]
     plant = json.loads((ardupilot_dir / "plant_stats.json").read_text())
     assert [v["mode"] for v in plant["vehicles"]] == ["LOITER", "LOITER"]
     assert all(v["rejected_setpoints"] == 0 for v in plant["vehicles"])

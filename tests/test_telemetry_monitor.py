@@ -145,18 +145,37 @@ def test_max_bad_jumps_make_unhealthy_then_rebaseline() -> None:
         t = 0.21 + 0.01 * k
         assert not mon.on_position(t, t, far, ZERO3)
         mon.on_attitude(t, LEVEL, ZERO3)
-    t = 0.21 + 0.01 * (MAX_BAD - 1)
+    t_last_bad = t = 0.21 + 0.01 * (MAX_BAD - 1)
     ok, problem = mon.health(t)
     assert not ok and problem == f"{MAX_BAD} bad position samples in a row"
     np.testing.assert_array_equal(mon.pos_ned_m, [1.0, 2.0, -3.0])
-    # an estimator reset: the next sample is the new baseline, and the stream is healthy again
+    # an estimator reset: the next sample is the new baseline, and jumps are measured from it ...
     t += 0.01
     assert mon.on_position(t, t, far, ZERO3)
     mon.on_attitude(t, LEVEL, ZERO3)
     np.testing.assert_array_equal(mon.pos_ned_m, far)
-    assert mon.health(t) == (True, "")
     t += 0.01
-    assert mon.on_position(t, t, (101.2, 2.0, -3.0), ZERO3)  # ... and jumps are measured from it
+    assert mon.on_position(t, t, (101.2, 2.0, -3.0), ZERO3)
+    # ... but the verdict stays unhealthy for one stale timeout after the run's last bad sample
+    while t < t_last_bad + STALE_S - 0.005:
+        assert mon.health(t) == (False, f"{MAX_BAD} bad position samples in a row"), t
+        t += 0.01
+        feed(mon, t, pos=(101.2, 2.0, -3.0))
+    t = t_last_bad + STALE_S + 0.01
+    feed(mon, t, pos=(101.2, 2.0, -3.0))
+    assert mon.health(t) == (True, "")
+
+
+def test_a_burst_between_two_ticks_is_not_missed() -> None:
+    """max_bad + 1 jumps delivered at once (a buffered link): the last one re-baselines, and the
+    next tick's health still reports the run (it used to read healthy: CI saw it)."""
+    mon = primed()
+    t = 0.21
+    accepted = [mon.on_position(t, t, (6.0, 2.0, -3.0), ZERO3) for _ in range(MAX_BAD + 1)]
+    assert accepted == [False] * MAX_BAD + [True]
+    assert mon.bad_in_row["position"] == 0
+    mon.on_attitude(t, LEVEL, ZERO3)
+    assert mon.health(t + 0.01) == (False, f"{MAX_BAD} bad position samples in a row")
 
 
 def test_max_bad_attitude_samples_make_unhealthy() -> None:
@@ -168,7 +187,12 @@ def test_max_bad_attitude_samples_make_unhealthy() -> None:
     ok, problem = mon.health(0.25)
     assert not ok and "attitude" in problem
     assert mon.on_attitude(0.26, LEVEL, ZERO3)
-    assert mon.health(0.26)[0]
+    assert not mon.health(0.26)[0]  # latched for STALE_S after the last bad sample (0.25)
+    t = 0.26
+    while t < 0.25 + STALE_S + 0.01:
+        t += 0.01
+        feed(mon, t)
+    assert mon.health(t) == (True, "")
 
 
 # --- staleness and rate -------------------------------------------------------------------------

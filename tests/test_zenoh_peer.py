@@ -126,9 +126,13 @@ def test_receive_returns_exactly_what_was_published() -> None:
 
 
 def test_lockstep_delivery_rule_200_ticks() -> None:
-    """Each vehicle in its own thread: publish tick k, then use the peer's packet of tick k-1."""
+    """Each vehicle in its own thread: publish tick k, then use the peer's packet of tick k-1.
+
+    Lockstep links block when congested: with zenoh's drop policy this test lost a sample in about
+    1 run of 100 on this 2-core machine (its tx task not scheduled within wait_before_drop), see
+    bench/zenoh_loss.py."""
     n_ticks = 200
-    with link_pair() as (a, b):
+    with link_pair(block_when_congested=True) as (a, b):
         errors: list[str] = []
 
         def vehicle(link: ZenohPeerLink) -> None:
@@ -355,3 +359,15 @@ def test_client_mode_through_a_router() -> None:
                 assert_same(a.receive(k), packet(2, k))
             b.close()
             assert wait_until(lambda: not a.peer_alive, 2.0)
+
+
+def test_lockstep_links_block_and_realtime_links_drop() -> None:
+    """SITL's lockstep stacks must not lose a sample; ``ycable offboard`` must never block its loop on one."""
+    from ycable.runconfig import load_run_configs
+    from ycable.sitl_flightstack import zenoh_config
+
+    cfgs = load_run_configs("scenario1")
+    for vid in (1, 2):
+        lockstep, realtime = zenoh_config(cfgs, vid, lockstep=True), zenoh_config(cfgs, vid, lockstep=False)
+        assert lockstep.block_when_congested and not realtime.block_when_congested
+        assert lockstep.listen == realtime.listen and lockstep.connect == realtime.connect

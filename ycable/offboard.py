@@ -102,7 +102,7 @@ class VehicleController:
         self.conn: Any = None
         self.tlog: TlogWriter | None = None
         self.gcs: GcsLink | None = None
-        self.link = ZenohPeerLink(self.vehicle_id, zenoh_config(cfgs, self.vehicle_id))
+        self.link = ZenohPeerLink(self.vehicle_id, zenoh_config(cfgs, self.vehicle_id, lockstep=False))
         try:  # from here on a failure must close the Zenoh session, or its threads keep the process alive
             self.peer = LatestPeer(self.link, ocfg.peer_timeout_s)
             self.fs = FlightStack(self.vehicle_id, cfgs.vehicle, gains, self.peer, self.mission)
@@ -168,6 +168,10 @@ class VehicleController:
             0,
         )  # fmt: skip
         self.acks: list[dict[str, object]] = []
+        # set by run_controllers: the loop's worst lateness against its schedule while engaged (the
+        # first calls, which load the compiled laws, are not counted), and when (controller time)
+        self.max_tick_late_wall_s = 0.0
+        self.max_tick_late_at_s = 0.0
 
     # --- the tick -----------------------------------------------------------------------------------
     def tick(self, now_s: float, peer_age_scale: float = 1.0) -> None:
@@ -506,6 +510,8 @@ class VehicleController:
             "telemetry": self.tel.counts,
             "zenoh": self.link.stats(),
             "acks": self.acks,
+            "max_tick_late_wall_s": self.max_tick_late_wall_s,
+            "max_tick_late_at_s": self.max_tick_late_at_s,
             **self.counts,
         }
         (self.out_dir / f"offboard{vid}_stats.json").write_text(json.dumps(stats, indent=2))
@@ -598,6 +604,10 @@ def run_controllers(
             delay = wall0 + k * period / speed - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+            else:
+                for c in controllers:
+                    if c.sup.phase == Phase.ENGAGED and -delay > c.max_tick_late_wall_s:
+                        c.max_tick_late_wall_s, c.max_tick_late_at_s = -delay, now_s
         except (KeyboardInterrupt, SystemExit):
             if stopping_since is not None:
                 code = 1

@@ -69,6 +69,11 @@ def offboard_result(out: Path, cfgs: RunConfigs, wall_s: float) -> RunResult:
                 for p in pstats["vehicles"]
             ],  # fmt: skip
             "tlogs": sorted(p.name for p in out.glob("*.tlog")),
+            # a host that stalls the processes (they run on the wall clock) shows here, in wall seconds
+            "max_loop_late_wall_s": {
+                "plant": pstats["max_behind_wall_s"],
+                "controllers": [v["max_tick_late_wall_s"] for v in vstats],
+            },
         },
     )
     return build_result(rows, stack_rows, info)

@@ -35,16 +35,22 @@ TLOG_EPOCH_US = 1_767_225_600_000_000  # 2026-01-01T00:00:00Z: tlog stamps = epo
 HEARTBEAT_PERIOD_US = 1_000_000
 
 
-def zenoh_config(cfgs: RunConfigs, vehicle_id: int) -> ZenohConfig:
-    """Peer mode on explicit endpoints (vehicle 2 connects to vehicle 1), or client mode via routers."""
+def zenoh_config(cfgs: RunConfigs, vehicle_id: int, lockstep: bool) -> ZenohConfig:
+    """Peer mode on explicit endpoints (vehicle 2 connects to vehicle 1), or client mode via routers.
+
+    ``lockstep``: the flight stack waits for the peer's packet of every tick, so the link must be
+    lossless and a full tx queue blocks the sender: with one busy process alongside, zenoh's drop
+    policy lost 44 of 60 300 samples, blocking none (bench/zenoh_loss.py), and a lost sample changes
+    the run. A real-time loop (``ycable offboard``) must never block on the network: a full queue
+    drops the sample.
+    """
     s = cfgs.sitl
+    common = {"formation": s.formation, "receive_timeout_s": s.receive_timeout_s, "block_when_congested": lockstep}
     if s.zenoh_mode == "client":
-        return ZenohConfig(formation=s.formation, mode="client", listen=[], connect=list(s.router_endpoints),
-                           receive_timeout_s=s.receive_timeout_s)  # fmt: skip
+        return ZenohConfig(mode="client", listen=[], connect=list(s.router_endpoints), **common)
     own = f"tcp/{s.zenoh_host}:{s.zenoh_ports[vehicle_id - 1]}"
     peer = f"tcp/{s.zenoh_host}:{s.zenoh_ports[2 - vehicle_id]}"
-    return ZenohConfig(formation=s.formation, mode="peer", listen=[own], connect=[peer] if vehicle_id == 2 else [],
-                       receive_timeout_s=s.receive_timeout_s)  # fmt: skip
+    return ZenohConfig(mode="peer", listen=[own], connect=[peer] if vehicle_id == 2 else [], **common)
 
 
 class TimedLink:
@@ -85,7 +91,7 @@ class FlightStackProcess:
         self.out_dir = out_dir
         self.realtime = realtime
         s = cfgs.sitl
-        self.link = ZenohPeerLink(self.vehicle_id, zenoh_config(cfgs, self.vehicle_id))
+        self.link = ZenohPeerLink(self.vehicle_id, zenoh_config(cfgs, self.vehicle_id, lockstep=True))
         self.link.on_peer_lost = self._peer_lost
         self.timed_link = TimedLink(self.link)
         # vehicle 1 flies the scenario's mission through its commander (hold, take-off, land, formation

@@ -28,6 +28,8 @@ within milliseconds. A frozen process keeps its socket open and is only seen los
 Configuration: ``mode="peer"`` with explicit listen/connect endpoints and multicast scouting off needs
 no router (vehicle 2 connects to vehicle 1, see :func:`peer_endpoints`); ``mode="client"`` connects
 to a ``zenohd`` router given in ``connect``. Samples go express (no batching) at REAL_TIME priority.
+A full tx queue drops the sample (``block_when_congested=False``, for real-time loops) or blocks the
+sender (lockstep: lossless).
 """
 
 from __future__ import annotations
