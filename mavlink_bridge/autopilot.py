@@ -25,6 +25,7 @@ PX4_AUTO_SUB_MODE_LOITER = 3
 PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
 PX4_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND"}
 ARDUPILOT_GUIDED_NOGPS = 20
+GRIPPER_INSTANCE = 1.0  # MAV_CMD_DO_GRIPPER param1: the one gripper (PX4 and ArduPilot have one output)
 ARDUPILOT_MODES = {0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL", 9: "LAND",
                    16: "POSHOLD", 17: "BRAKE", 20: "GUIDED_NOGPS"}  # fmt: skip
 AUTOPILOT_IDS = {"px4": mavlink.MAV_AUTOPILOT_PX4, "ardupilot": mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA}
@@ -92,3 +93,9 @@ def command_long(
 ) -> mavlink.MAVLink_command_long_message:
     p = [float(v) for v in params] + [0.0] * (7 - len(params))
     return mavlink.MAVLink_command_long_message(target_system, target_component, command, confirmation, *p)
+
+
+def gripper_release(target_system: int, target_component: int) -> mavlink.MAVLink_command_long_message:
+    """MAV_CMD_DO_GRIPPER release: the autopilot's gripper output opens the Y cable's hook."""
+    params = (GRIPPER_INSTANCE, float(mavlink.GRIPPER_ACTION_RELEASE))
+    return command_long(target_system, target_component, mavlink.MAV_CMD_DO_GRIPPER, params)

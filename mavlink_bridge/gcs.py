@@ -114,8 +114,8 @@ MAX_MSG_ID = 0xFFFFFF  # MAVLink 2 message ids are 24 bit
 TIME_EPS_S = 1e-9  # tolerance of the schedule against float round-off in the tick time
 INTERVAL_DISABLE = -1.0  # SET_MESSAGE_INTERVAL param2 values with a special meaning
 INTERVAL_DEFAULT = 0.0
-GRIPPER_RELEASE = 0.0  # DO_GRIPPER param2
-GRIPPER_GRAB = 1.0
+GRIPPER_RELEASE = float(mavlink.GRIPPER_ACTION_RELEASE)  # DO_GRIPPER param2
+GRIPPER_GRAB = float(mavlink.GRIPPER_ACTION_GRAB)
 GRIPPER_INSTANCES = (0.0, 1.0)  # 0 = all grippers, 1 = the only one (the Y cable's release hook)
 SEVERITY_MIN, SEVERITY_MAX = mavlink.MAV_SEVERITY_EMERGENCY, mavlink.MAV_SEVERITY_DEBUG
 
@@ -319,7 +319,8 @@ class GcsLink:
     ``truth`` returns a dict with any of ``L``, ``alpha``, ``beta``, ``tension`` (SI units);
     ``on_command(command, params)`` decides the commands this class does not handle itself and
     returns (MAV_RESULT, text; a non-empty text is also sent as STATUSTEXT); ``on_release()``
-    releases the payload (returning False refuses); ``in_air()`` tells whether a disarm needs
+    releases the payload (returning False refuses; a str is sent as STATUSTEXT instead of "Payload
+    released", e.g. when the release was only passed on to an autopilot); ``in_air()`` tells whether a disarm needs
     force (default: armed means flying, the scenarios start in hover).
     """
 
@@ -933,7 +934,7 @@ class GcsLink:
         if done is False:
             return mavlink.MAV_RESULT_DENIED
         self.released = True
-        self.statustext(mavlink.MAV_SEVERITY_NOTICE, "Payload released")
+        self.statustext(mavlink.MAV_SEVERITY_NOTICE, done if isinstance(done, str) else "Payload released")
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_set_interval(self, params: list[float], addr: Address) -> int:

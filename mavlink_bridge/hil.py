@@ -31,7 +31,7 @@ FIELDS_ACCEL_GYRO = 0b111111  # HIL_SENSOR fields_updated: xyz accel, xyz gyro
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0  # PX4's default SITL home
 EARTH_RADIUS_M = 6378137.0
 UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # MAVLink: NaN in the first element = unknown
-GRIPPER_RELEASE = 0.0  # MAV_CMD_DO_GRIPPER param2: 0 release, 1 grab
+GRIPPER_RELEASE = float(mavlink.GRIPPER_ACTION_RELEASE)  # MAV_CMD_DO_GRIPPER param2
 RELEASED_NAME = "RELEASED"  # NAMED_VALUE_FLOAT from the plant: 1 once the release hook has opened
 
 

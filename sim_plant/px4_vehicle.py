@@ -32,6 +32,10 @@ PX4 semantics mirrored (see the PX4 user guide, "Offboard Mode", and commander's
   (511); MAV_CMD_REQUEST_MESSAGE (512) answers AUTOPILOT_VERSION, HEARTBEAT and every streamed
   message; MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES (520) answers AUTOPILOT_VERSION. Every
   COMMAND_LONG or COMMAND_INT gets a COMMAND_ACK (UNSUPPORTED for unknown commands).
+* Release hook: the vehicle whose gripper output is wired to the Y cable's hook (``release_hook``)
+  answers MAV_CMD_DO_GRIPPER (211) param2 0 (release) by opening it and ACCEPTED (again ACCEPTED
+  once open: the hook stays open); grab (param2 1) is DENIED, since no payload can be re-hooked in
+  flight. A vehicle without the hook answers UNSUPPORTED (PX4 with no gripper configured).
 * SYS_STATUS sensor bits as PX4 on an external position source: gyro, accel, mag, vision position,
   AHRS, the controllers and motor outputs present/enabled/healthy, PREARM_CHECK healthy (armable); no
   GPS, no RC. MAVSDK's ``Telemetry.health`` is built from these bits.
@@ -168,6 +172,7 @@ class Px4Vehicle:
         bind: Address = ("127.0.0.1", 0),
         remote: Address | None = None,
         com_of_loss_t_s: float = COM_OF_LOSS_T_DEFAULT_S,
+        release_hook: Callable[[], None] | None = None,
     ) -> None:
         if index not in (0, 1):
             raise ValueError(f"index must be 0 or 1, got {index}")
@@ -182,6 +187,7 @@ class Px4Vehicle:
         self.vehicle = vehicle_params
         self.gains = gains
         self.com_of_loss_t_s = float(com_of_loss_t_s)
+        self.release_hook = release_hook  # opens the Y cable's hook (None: no gripper on this vehicle)
         self.remote: Address = ("127.0.0.1", 14540 + index) if remote is None else remote
         self._peer: Address | None = None  # last sender: PX4's UDP link answers there
 
@@ -226,6 +232,7 @@ class Px4Vehicle:
             mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
             mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_interval,
             mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mavlink.MAV_CMD_DO_GRIPPER: self._cmd_gripper,
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: lambda p: self._reply_message(
                 mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
             ),
@@ -460,6 +467,18 @@ class Px4Vehicle:
             self._set_mode(CUSTOM_MODE_HOLD)
         else:
             return mavlink.MAV_RESULT_UNSUPPORTED
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_gripper(self, p: list[float]) -> int:
+        """MAV_CMD_DO_GRIPPER: param1 the gripper instance (this vehicle has at most one), param2 the action."""
+        if self.release_hook is None:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if p[1] == mavlink.GRIPPER_ACTION_GRAB:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, "Gripper: cannot grab in flight")
+            return mavlink.MAV_RESULT_DENIED
+        if p[1] != mavlink.GRIPPER_ACTION_RELEASE:
+            return mavlink.MAV_RESULT_DENIED
+        self.release_hook()
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_set_interval(self, p: list[float]) -> int:

@@ -229,6 +229,8 @@ class PlantServer:
         from ycable.sim import PLANT_ROW, plant_row  # the log-row layout shared with the in-process harness
 
         rows = np.full((n_steps // self.log_every + 1, PLANT_ROW), np.nan)
+        # the scenario's scheduled release, at the same step boundary as the in-process harness's
+        release_k = None if sc.release_s is None else int(round(sc.release_s * self.exchange_hz))
         self.wait_for_vehicles()
         wall0 = time.perf_counter()
         row = 0
@@ -247,6 +249,11 @@ class PlantServer:
             self.t_answers_s += t1 - t0
             if k == n_steps:
                 break
+            if k == release_k and not self.plant.released:
+                self.plant.release_payload()
+                self.release_t_s = self.plant.t_s
+                self._truth_now = True  # tell both stacks at once that the hook is open
+                log.warning("payload released at t = %.3f s (scenario release_s)", self.plant.t_s)
             slack_before = self.plant.slack_events
             try:
                 self.plant.step(self.substeps)

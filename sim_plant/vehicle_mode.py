@@ -80,7 +80,10 @@ class VehicleModeServer:
         self.vehicles: list[Px4Vehicle] = []
         try:
             for i in (0, 1):
-                where = {"bind": (host, sitl.api_local_ports[i]), "remote": (host, sitl.api_remote_ports[i])}
+                where: dict[str, object] = {"bind": (host, sitl.api_local_ports[i]),
+                                            "remote": (host, sitl.api_remote_ports[i])}  # fmt: skip
+                if i == sitl.release_hook_vehicle - 1:
+                    where["release_hook"] = lambda i=i: self._release(i)
                 if ardupilot is None:
                     v: Px4Vehicle = Px4Vehicle(self.plant, i, sitl.system_ids[i], vehicle, gains, **where,
                                                com_of_loss_t_s=com_of_loss_t_s)  # fmt: skip
@@ -98,7 +101,16 @@ class VehicleModeServer:
         self.t_boot_s = 0.0
         self.physics_start_s: float | None = None
         self.late_events = 0
+        self.release_t_s: float | None = None  # boot time the hook opened
         self.max_behind_wall_s = 0.0  # worst lateness of the loop against the wall clock (a stalled host shows here)
+
+    def _release(self, index: int) -> None:
+        """The hook vehicle's gripper output: open the Y cable's release hook (between two steps)."""
+        if self.plant.released:
+            return
+        self.plant.release_payload()
+        self.release_t_s = self.t_boot_s
+        log.warning("payload released at t = %.3f s (DO_GRIPPER to vehicle %d)", self.t_boot_s, index + 1)
 
     def run(self) -> dict[str, object]:
         """Loop until SIGTERM/SIGINT, a plant fault or ``max_duration_s``; writes rows and stats."""
@@ -163,6 +175,7 @@ class VehicleModeServer:
             "plant_fault": self.fault,
             "late_events": self.late_events,
             "max_behind_wall_s": self.max_behind_wall_s,
+            "payload_released_s": self.release_t_s,
             "vehicles": [{"sysid": v.sysid, "mode": v.mode_name, "armed": v.armed, **v.stats} for v in self.vehicles],
         }
         (self.out_dir / "plant_stats.json").write_text(json.dumps(stats, indent=2))

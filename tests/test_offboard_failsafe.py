@@ -7,6 +7,7 @@ telemetry can be cut while its commands still get through (a one-way radio fade)
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import re
@@ -138,8 +139,8 @@ def _spawn(f: Formation, name: str, argv: list[str]) -> None:
                                          start_new_session=True)  # fmt: skip
 
 
-@pytest.fixture
-def formation(tmp_path: Path) -> Iterator[Formation]:
+@contextlib.contextmanager
+def flying(tmp_path: Path, scenario: str = "scenario1") -> Iterator[Formation]:
     """Plant + relay for vehicle 1 + two controllers with --arm (and a GCS link for vehicle 1), flying."""
     sitl = load_sitl()
     ports = free_ports(len(sitl.all_ports()) + 2)
@@ -153,13 +154,13 @@ def formation(tmp_path: Path) -> Iterator[Formation]:
     try:
         f.relay = UdpRelay(sitl.api_remote_ports[0], relay_target)
         f.relay.start()
-        _spawn(f, "plant", [sys.executable, "-m", "sim_plant", "scenario1", "--vehicle-mode", "--out", str(tmp_path),
+        _spawn(f, "plant", [sys.executable, "-m", "sim_plant", scenario, "--vehicle-mode", "--out", str(tmp_path),
                             "--ports", port_arg, "--duration", "120"])  # fmt: skip
         for i, (port, gcs) in enumerate(((relay_target, ["--gcs", f"udpout:{HOST}:{gcs_port}"]),
                                          (sitl.api_remote_ports[1], []))):  # fmt: skip
             _spawn(f, f"offboard{i + 1}", [sys.executable, "-m", "ycable.offboard_main", "--instance", str(i),
                                            "--vehicle", f"udpin:{HOST}:{port}", "--arm", "--ports", port_arg,
-                                           "--out", str(tmp_path), *gcs])  # fmt: skip
+                                           "--scenario", scenario, "--out", str(tmp_path), *gcs])  # fmt: skip
         f.wait_for("offboard1", "mission clock started", ENGAGE_TIMEOUT_S)
         yield f
     finally:
@@ -169,6 +170,12 @@ def formation(tmp_path: Path) -> Iterator[Formation]:
         if f.relay is not None:
             f.relay.stop()
         f.gcs.close()
+
+
+@pytest.fixture
+def formation(tmp_path: Path) -> Iterator[Formation]:
+    with flying(tmp_path) as f:
+        yield f
 
 
 def _vehicles(f: Formation) -> list[dict[str, object]]:
@@ -294,6 +301,80 @@ def test_safety_limits_are_live_mavlink_parameters(formation: Formation) -> None
     send(mavlink.MAVLink_param_set_message(sysid, compid, b"OFB_XY_VEL_MAX", 0.05, mavlink.MAV_PARAM_TYPE_REAL32))
     assert _param_value(gcs, "OFB_XY_VEL_MAX") == pytest.approx(cfg.vel_xy_max_m_s)  # below its range
     assert "Traceback" not in formation.log("offboard1")
+
+
+def _command_ack(gcs: socket.socket, command: int, timeout_s: float = 5.0) -> int:
+    """The result of the next COMMAND_ACK for ``command`` that arrives on the ground-station socket."""
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            data = gcs.recv(65535)
+        except TimeoutError:
+            continue
+        for m in parser.parse_buffer(data) or []:
+            if m.get_type() == "COMMAND_ACK" and m.command == command:
+                return int(m.result)
+    raise AssertionError(f"no COMMAND_ACK for {command} within {timeout_s} s")
+
+
+def test_payload_release_from_the_ground_station_through_the_autopilot(formation: Formation) -> None:
+    """DO_GRIPPER on the controller's ground-station link goes to its autopilot, whose gripper output
+    opens the hook (vehicle mode: vehicle 1's); the formation flies on without the payload."""
+    gcs = formation.gcs
+    assert gcs is not None
+    _, addr = gcs.recvfrom(65535)
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    release = mavlink.MAVLink_command_long_message(1, load_offboard().component_id, mavlink.MAV_CMD_DO_GRIPPER, 0,
+                                                   1.0, mavlink.GRIPPER_ACTION_RELEASE, 0, 0, 0, 0, 0)  # fmt: skip
+    _drain(gcs)
+    gcs.sendto(release.pack(mav), addr)
+    assert _command_ack(gcs, mavlink.MAV_CMD_DO_GRIPPER) == mavlink.MAV_RESULT_ACCEPTED
+    formation.wait_for("offboard1", "the autopilot opened the release hook: payload released", 2.0)
+    formation.wait_for("plant", r"payload released at t = .* \(DO_GRIPPER to vehicle 1\)", 2.0)
+    _drain(gcs)
+    gcs.sendto(release.pack(mav), addr)  # once released, a second release is refused by the controller
+    assert _command_ack(gcs, mavlink.MAV_CMD_DO_GRIPPER) == mavlink.MAV_RESULT_DENIED
+    time.sleep(3.0)  # the formation flies on: each UDE absorbs the payload share it no longer carries
+    for name in ("offboard1", "offboard2"):
+        assert "handing back" not in formation.log(name), formation.log(name)[-2000:]
+    v1, v2 = _vehicles(formation)
+    assert v1["mode"] == v2["mode"] == "AUTO.LOITER"
+    assert formation.plant_stats()["payload_released_s"] is not None
+    stats = json.loads((formation.out / "offboard1_stats.json").read_text())
+    assert stats["handed_back_because"] == "stopped (Ctrl-C / SIGTERM)"
+
+
+def test_the_scenarios_scheduled_release_goes_through_vehicle_1s_autopilot(tmp_path: Path) -> None:
+    """`[events] release_s` in mission time: vehicle 1's controller (it keeps the mission clock) asks its
+    autopilot; the hook opens that long after both vehicles engaged, and the formation flies on."""
+    from ycable.config import CONFIG_DIR
+
+    release_s = 1.5
+    path = tmp_path / "scenario1_release.toml"
+    path.write_text(
+        (CONFIG_DIR / "scenarios" / "scenario1.toml").read_text() + f"\n[events]\nrelease_s = {release_s}\n"
+    )
+    with flying(tmp_path, str(path)) as f:
+        f.wait_for("offboard1", "the autopilot opened the release hook: payload released", release_s + 3.0)
+        f.wait_for("plant", r"payload released at t = .* \(DO_GRIPPER to vehicle 1\)", 1.0)
+        time.sleep(2.0)
+        for name in ("offboard1", "offboard2"):
+            assert "handing back" not in f.log(name), f.log(name)[-2000:]
+        v1, v2 = _vehicles(f)
+        assert v1["mode"] == v2["mode"] == "AUTO.LOITER"
+        assert f.plant_stats()["payload_released_s"] is not None
+        log1 = f.log("offboard1")
+
+    def wall_s(event: str) -> float:
+        m = re.search(r"^(\d\d):(\d\d):(\d\d\.\d+) offboard1 INFO vehicle 1: " + event, log1, re.M)
+        assert m is not None, event
+        return 3600.0 * int(m[1]) + 60.0 * int(m[2]) + float(m[3])
+
+    after_s = wall_s("scenario release_s reached") - wall_s("formation engaged: mission clock started")
+    print(f"scheduled release {after_s:.3f} s after the mission clock started (release_s {release_s:g} s)")
+    assert release_s <= after_s < release_s + 0.1  # mission time runs on the controller's clock
 
 
 def _setpoints(tlog: Path) -> list[mavlink.MAVLink_message]:

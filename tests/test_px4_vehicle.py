@@ -354,6 +354,40 @@ def test_offboard_loss_switches_to_hold_and_holds(rig: Rig) -> None:
     assert rig.clients[0].of_type("HEARTBEAT")[-1].custom_mode == CUSTOM_MODE_HOLD
 
 
+def test_gripper_opens_the_hook_on_the_hook_vehicle_only_and_both_keep_holding(rig: Rig) -> None:
+    """DO_GRIPPER: the hook vehicle releases (the cables go limp, no pull on either vehicle), grab is
+    refused, the other vehicle has no gripper; both hold their place without the payload's weight."""
+    rig.vehicles[0].release_hook = rig.plant.release_payload  # the gripper output wired to the hook
+    vp = load_vehicle()
+    rig.arm_all()
+    rig.run(2.0)  # hold, the cable pull estimated
+    c0, c1 = rig.clients
+    for c in rig.clients:
+        c.drain()  # 2 s of telemetry nearly fill a client socket's receive buffer: read it before asking
+    grip = mavlink.MAV_CMD_DO_GRIPPER
+    c1.command(grip, 1.0, mavlink.GRIPPER_ACTION_RELEASE)
+    c0.command(grip, 1.0, mavlink.GRIPPER_ACTION_GRAB)
+    rig.service_only()
+    assert c1.acks(grip) == [mavlink.MAV_RESULT_UNSUPPORTED] and c0.acks(grip) == [mavlink.MAV_RESULT_DENIED]
+    assert not rig.plant.released
+    pull = [float(np.linalg.norm(rig.plant.cable_force_ned(i))) for i in (0, 1)]  # m_p g / 2 tilted inwards
+    c0.command(grip, 1.0, mavlink.GRIPPER_ACTION_RELEASE)
+    rig.service_only()
+    assert c0.acks(grip)[-1] == mavlink.MAV_RESULT_ACCEPTED and rig.plant.released
+    start = [rig.plant.pos_ned(i).copy() for i in (0, 1)]
+    rig.run(0.3)
+    for i in (0, 1):  # the hook is open: no cable force any more (the plant stops modelling the payload)
+        assert pull[i] >= 0.5 * vp.payload_mass_kg * vp.gravity_m_s2 and np.all(rig.plant.cable_force_ned(i) == 0.0)
+    rig.run(4.0)
+    for i in (0, 1):  # the hold's UDE absorbs the lost payload share (m_p g / 2 less to carry)
+        assert np.linalg.norm(rig.plant.pos_ned(i) - start[i]) < 0.3
+        assert rig.vehicles[i].custom_mode == CUSTOM_MODE_POSCTL
+    c0.drain()
+    c0.command(grip, 1.0, mavlink.GRIPPER_ACTION_RELEASE)  # the hook stays open: releasing again is harmless
+    rig.service_only()
+    assert c0.acks(grip)[-1] == mavlink.MAV_RESULT_ACCEPTED
+
+
 def test_bad_setpoints_rejected_motors_finite(rig: Rig) -> None:
     hook = _offboard(rig)
     rig.on_tick.remove(hook)

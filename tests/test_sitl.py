@@ -68,6 +68,27 @@ def test_sitl_matches_the_in_process_run_within_a_millimetre(sitl_dir: str) -> N
     )
 
 
+def test_a_scheduled_release_happens_at_the_same_step_as_in_process(tmp_path: Path) -> None:
+    """`[events] release_s`: the SITL plant opens the hook at the step the in-process harness does, and
+    the runs stay the same (positions within 1 mm, the tension gone from the same sample on)."""
+    from ycable.config import CONFIG_DIR
+
+    release_s, duration_s = 3.0, 5.0
+    path = tmp_path / "scenario4_release.toml"
+    path.write_text(
+        (CONFIG_DIR / "scenarios" / "scenario4.toml").read_text() + f"\n[events]\nrelease_s = {release_s}\n"
+    )
+    ref = Simulation(load_scenario(path).with_duration(duration_s), load_vehicle(), load_gains()).run()
+    sitl = run_sitl(str(path), tmp_path / "run", duration_s=duration_s)
+    for r in (ref, sitl):
+        t, tension = r.col("t_s"), r.col("tension_n")
+        assert np.all(tension[t <= release_s] > 0.4) and np.all(tension[t > release_s] == 0.0)
+    for name in POSITION_COLUMNS:
+        assert np.max(np.abs(sitl.col(name) - ref.col(name))) < 1e-3, name
+    plant = json.loads((tmp_path / "run" / "plant_stats.json").read_text())
+    assert plant["payload_released_s"] == pytest.approx(release_s)
+
+
 def test_sitl_writes_readable_tlogs_per_flight_stack_link(sitl_dir: str) -> None:
     """One .tlog per flight-stack HIL link, readable by pymavlink with both directions' messages."""
     out = Path(sitl_dir) / "clean"

@@ -134,6 +134,7 @@ class VehicleController:
                 self._offboard_params()
                 self.gcs = GcsLink(self.fs, self.params, cfgs.sitl.system_ids[opts.instance], ocfg.component_id,
                                    gcs_addr=(host, port), bind=("0.0.0.0", 0), on_command=self._on_gcs_command,
+                                   on_release=self._release_payload,
                                    in_air=lambda: True, armed=False, rates_hz=dict(cfgs.sitl.gcs_streams_hz),
                                    tlog=TlogWriter(out_dir / f"offboard{self.vehicle_id}_gcs.tlog"),
                                    tlog_epoch_us=EPOCH_US)  # fmt: skip
@@ -151,6 +152,9 @@ class VehicleController:
         self.fatal = ""  # set when the vehicle must not be flown from here (wrong autopilot)
         self._last_mode_cmd = ""
         self._fs_started = False
+        # the scenario's scheduled release ([events] release_s, mission time): vehicle 1 keeps the mission
+        # clock, so it asks its own autopilot (whose gripper must open the hook, as in vehicle mode)
+        self._release_s = cfgs.scenario.release_s if self.mission is not None else None
         self.arm_requested = opts.arm
         self.stop_reason = ""
         self.gcs_last_s: float | None = None
@@ -213,6 +217,10 @@ class VehicleController:
             if self.mission is not None and self.sup.both_engaged(inp) and not self.mission.started:
                 self.mission.start(now_s)
                 self._event("info", "formation engaged: mission clock started")
+            if self._release_due(now_s):
+                self._release_s = None  # once
+                self._event("info", "scenario release_s reached")
+                self._release_payload()
             self.fs.packet.status = act.status
             self.fs.position_step(self.meas)  # also publishes this tick's packet to the peer
         if act.stream:
@@ -311,6 +319,16 @@ class VehicleController:
         if m.command == M.MAV_CMD_DO_SET_MODE and ok and self._last_mode_cmd == CMD_OFFBOARD:
             self.mode_ack_offboard = True
             self.mode_ack_until_s = now_s + self.ocfg.mode_retry_s
+        if m.command == M.MAV_CMD_DO_GRIPPER:
+            if ok:
+                self._event("info", "the autopilot opened the release hook: payload released")
+                if self.gcs is not None:
+                    self.gcs.released = True  # also when the scenario's schedule asked
+            else:
+                self._event("warning", f"the autopilot refused the payload release (MAV_RESULT {m.result})")
+                if self.gcs is not None:
+                    self.gcs.released = False  # nothing was released: the ground station may try again
+            return
         if not ok:
             log.warning("vehicle %d: command %d refused (result %d)", self.vehicle_id, m.command, m.result)
 
@@ -465,6 +483,23 @@ class VehicleController:
             self.stop_reason = self.stop_reason or "paused by the ground station"
             return M.MAV_RESULT_ACCEPTED, "Handing back to the autopilot's hold"
         return M.MAV_RESULT_UNSUPPORTED, ""
+
+    def _release_due(self, now_s: float) -> bool:
+        m = self.mission
+        return (
+            self._release_s is not None and m is not None and m.started and self.sup.phase == Phase.ENGAGED
+            and m.mission_time(now_s) >= self._release_s
+        )  # fmt: skip
+
+    def _release_payload(self) -> str | bool:
+        """A ground station's DO_GRIPPER release: passed on to the autopilot, whose gripper output opens
+        the hook; its COMMAND_ACK is reported when it arrives (``_on_ack``)."""
+        if self.target is None:
+            return False
+        log.info("vehicle %d: -> payload release (DO_GRIPPER)", self.vehicle_id)
+        self.counts["commands"] += 1
+        self._send(ap.gripper_release(*self.target), self.inp.now_s)
+        return "Payload release sent to the autopilot"
 
     def _event(self, level: str, text: str) -> None:
         lvl = {"info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}[level]

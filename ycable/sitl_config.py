@@ -33,6 +33,7 @@ class SitlConfig:
     api_local_ports: tuple[int, int] = (14580, 14581)
     gcs_streams_hz: tuple[tuple[str, float], ...] = ()
     api_streams_hz: tuple[tuple[str, float], ...] = ()
+    release_hook_vehicle: int = 1  # vehicle mode: whose gripper output opens the Y cable's hook
 
     def with_ports(self, hil: tuple[int, int], zenoh: tuple[int, int]) -> SitlConfig:
         return replace(self, hil_ports=hil, zenoh_ports=zenoh)
@@ -68,6 +69,10 @@ def load_sitl(path: str | Path | None = None) -> SitlConfig:
     hil = root.table("hil")
     zen = root.table("zenoh")
     mav = root.table("mavlink")
+    vm = root.table("vehicle_mode")
+    hook = vm.number("release_hook_vehicle")
+    if hook not in (1, 2):
+        raise vm.error("release_hook_vehicle", f"must be 1 or 2 (whose gripper opens the hook), got {hook:g}")
     hil_base = _port(hil, "base_port")
     zen_base = _port(zen, "base_port")
     routers = zen._get("router_endpoints", [])
@@ -101,8 +106,9 @@ def load_sitl(path: str | Path | None = None) -> SitlConfig:
         api_local_ports=(_port(mav, "api_local_base_port"), _port(mav, "api_local_base_port") + 1),
         gcs_streams_hz=streams["gcs_streams"],
         api_streams_hz=streams["api_streams"],
+        release_hook_vehicle=int(hook),
     )
-    for t in (root, hil, zen, mav):
+    for t in (root, hil, zen, mav, vm):
         t.done()
     from mavlink_bridge.gcs import STREAM_IDS
 
