@@ -372,9 +372,14 @@ def test_the_scenarios_scheduled_release_goes_through_vehicle_1s_autopilot(tmp_p
         assert m is not None, event
         return 3600.0 * int(m[1]) + 60.0 * int(m[2]) + float(m[3])
 
+    m = re.search(r"scenario release_s reached at mission time ([0-9.]+) s", log1)
+    assert m is not None
+    period = 1.0 / load_offboard().setpoint_hz
+    assert release_s <= float(m[1]) < release_s + 2.0 * period  # the first tick at or after release_s
+    # ... and on the wall clock (log stamps: 1 ms resolution, taken when each line was written)
     after_s = wall_s("scenario release_s reached") - wall_s("formation engaged: mission clock started")
-    print(f"scheduled release {after_s:.3f} s after the mission clock started (release_s {release_s:g} s)")
-    assert release_s <= after_s < release_s + 0.1  # mission time runs on the controller's clock
+    print(f"scheduled release at mission time {m[1]} s, {after_s:.3f} s of wall time after the mission clock started")
+    assert release_s - 0.02 < after_s < release_s + 0.1
 
 
 def _setpoints(tlog: Path) -> list[mavlink.MAVLink_message]:

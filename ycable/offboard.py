@@ -219,7 +219,10 @@ class VehicleController:
                 self._event("info", "formation engaged: mission clock started")
             if self._release_due(now_s):
                 self._release_s = None  # once
-                self._event("info", "scenario release_s reached")
+                assert self.mission is not None
+                self._event(
+                    "info", f"scenario release_s reached at mission time {self.mission.mission_time(now_s):.3f} s"
+                )
                 self._release_payload()
             self.fs.packet.status = act.status
             self.fs.position_step(self.meas)  # also publishes this tick's packet to the peer
