@@ -85,8 +85,7 @@ def test_a_scheduled_release_happens_at_the_same_step_as_in_process(tmp_path: Pa
         assert np.all(tension[t <= release_s] > 0.4) and np.all(tension[t > release_s] == 0.0)
     for name in POSITION_COLUMNS:
         assert np.max(np.abs(sitl.col(name) - ref.col(name))) < 1e-3, name
-    plant = json.loads((tmp_path / "run" / "plant_stats.json").read_text())
-    assert plant["payload_released_s"] == pytest.approx(release_s)
+    assert sitl.summary["payload_released_s"] == pytest.approx(release_s)
 
 
 def test_sitl_writes_readable_tlogs_per_flight_stack_link(sitl_dir: str) -> None:

@@ -217,7 +217,7 @@ def run_info(
         peer_packets_missing=sum(int(v["peer_packets_missing"]) for v in vstats),
         nan_rejects=sum(int(v["nan_rejects"]) for v in vstats),
         wall_s=wall_s,
-        extra=extra,
+        extra={"payload_released_s": pstats["payload_released_s"], **extra},  # plant time, or None
     )  # fmt: skip
 
 
