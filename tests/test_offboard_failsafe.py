@@ -17,9 +17,10 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -261,8 +262,8 @@ def _drain(gcs: socket.socket) -> None:
         gcs.settimeout(0.2)
 
 
-def _param_value(gcs: socket.socket, name: str, timeout_s: float = 5.0) -> float:
-    """The next PARAM_VALUE for ``name`` that arrives on the ground-station socket."""
+def _next_message(gcs: socket.socket, match: Callable[[Any], bool], what: str, timeout_s: float = 5.0) -> Any:
+    """The next message on the ground-station socket that ``match`` accepts (fails after ``timeout_s``)."""
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
     deadline = time.monotonic() + timeout_s
@@ -272,9 +273,21 @@ def _param_value(gcs: socket.socket, name: str, timeout_s: float = 5.0) -> float
         except TimeoutError:
             continue
         for m in parser.parse_buffer(data) or []:
-            if m.get_type() == "PARAM_VALUE" and m.param_id.rstrip("\x00") == name:
-                return float(m.param_value)
-    raise AssertionError(f"no PARAM_VALUE {name} within {timeout_s} s")  # the log is in the fixture's folder
+            if match(m):
+                return m
+    raise AssertionError(f"no {what} within {timeout_s} s")  # the logs are in the fixture's folder
+
+
+def _param_value(gcs: socket.socket, name: str) -> float:
+    """The next PARAM_VALUE for ``name``."""
+    is_it = lambda m: m.get_type() == "PARAM_VALUE" and m.param_id.rstrip("\x00") == name  # noqa: E731
+    return float(_next_message(gcs, is_it, f"PARAM_VALUE {name}").param_value)
+
+
+def _command_ack(gcs: socket.socket, command: int) -> int:
+    """The result of the next COMMAND_ACK for ``command``."""
+    is_it = lambda m: m.get_type() == "COMMAND_ACK" and m.command == command  # noqa: E731
+    return int(_next_message(gcs, is_it, f"COMMAND_ACK for {command}").result)
 
 
 def test_safety_limits_are_live_mavlink_parameters(formation: Formation) -> None:
@@ -301,22 +314,6 @@ def test_safety_limits_are_live_mavlink_parameters(formation: Formation) -> None
     send(mavlink.MAVLink_param_set_message(sysid, compid, b"OFB_XY_VEL_MAX", 0.05, mavlink.MAV_PARAM_TYPE_REAL32))
     assert _param_value(gcs, "OFB_XY_VEL_MAX") == pytest.approx(cfg.vel_xy_max_m_s)  # below its range
     assert "Traceback" not in formation.log("offboard1")
-
-
-def _command_ack(gcs: socket.socket, command: int, timeout_s: float = 5.0) -> int:
-    """The result of the next COMMAND_ACK for ``command`` that arrives on the ground-station socket."""
-    parser = mavlink.MAVLink(None)
-    parser.robust_parsing = True
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            data = gcs.recv(65535)
-        except TimeoutError:
-            continue
-        for m in parser.parse_buffer(data) or []:
-            if m.get_type() == "COMMAND_ACK" and m.command == command:
-                return int(m.result)
-    raise AssertionError(f"no COMMAND_ACK for {command} within {timeout_s} s")
 
 
 def test_payload_release_from_the_ground_station_through_the_autopilot(formation: Formation) -> None:
