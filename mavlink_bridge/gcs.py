@@ -320,8 +320,8 @@ class GcsLink:
     ``on_command(command, params)`` decides the commands this class does not handle itself and
     returns (MAV_RESULT, text; a non-empty text is also sent as STATUSTEXT); ``on_release()``
     releases the payload (returning False refuses; a str is sent as STATUSTEXT instead of "Payload
-    released", e.g. when the release was only passed on to an autopilot); ``in_air()`` tells whether a disarm needs
-    force (default: armed means flying, the scenarios start in hover).
+    released", e.g. when the release was only passed on to an autopilot); ``in_air()`` tells
+    whether a disarm needs force (default: armed means flying, the scenarios start in hover).
     """
 
     def __init__(

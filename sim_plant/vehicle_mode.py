@@ -102,7 +102,7 @@ class VehicleModeServer:
         self.physics_start_s: float | None = None
         self.late_events = 0
         self.release_t_s: float | None = None  # boot time the hook opened
-        self.max_behind_wall_s = 0.0  # worst lateness of the loop against the wall clock (a stalled host shows here)
+        self.max_behind_wall_s = 0.0  # worst lateness against the wall clock (a stalled host shows here)
 
     def _release(self, index: int) -> None:
         """The hook vehicle's gripper output: open the Y cable's release hook (between two steps)."""

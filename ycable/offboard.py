@@ -217,12 +217,10 @@ class VehicleController:
             if self.mission is not None and self.sup.both_engaged(inp) and not self.mission.started:
                 self.mission.start(now_s)
                 self._event("info", "formation engaged: mission clock started")
-            if self._release_due(now_s):
+            t_release = self._release_due(now_s)
+            if t_release is not None:
                 self._release_s = None  # once
-                assert self.mission is not None
-                self._event(
-                    "info", f"scenario release_s reached at mission time {self.mission.mission_time(now_s):.3f} s"
-                )
+                self._event("info", f"scenario release_s reached at mission time {t_release:.3f} s")
                 self._release_payload()
             self.fs.packet.status = act.status
             self.fs.position_step(self.meas)  # also publishes this tick's packet to the peer
@@ -487,16 +485,17 @@ class VehicleController:
             return M.MAV_RESULT_ACCEPTED, "Handing back to the autopilot's hold"
         return M.MAV_RESULT_UNSUPPORTED, ""
 
-    def _release_due(self, now_s: float) -> bool:
+    def _release_due(self, now_s: float) -> float | None:
+        """The mission time, if the scenario's release is due now (engaged, and only on vehicle 1)."""
         m = self.mission
-        return (
-            self._release_s is not None and m is not None and m.started and self.sup.phase == Phase.ENGAGED
-            and m.mission_time(now_s) >= self._release_s
-        )  # fmt: skip
+        if self._release_s is None or m is None or not m.started or self.sup.phase != Phase.ENGAGED:
+            return None
+        t = m.mission_time(now_s)
+        return t if t >= self._release_s else None
 
     def _release_payload(self) -> str | bool:
-        """A ground station's DO_GRIPPER release: passed on to the autopilot, whose gripper output opens
-        the hook; its COMMAND_ACK is reported when it arrives (``_on_ack``)."""
+        """A DO_GRIPPER release (ground station or schedule): passed on to the autopilot, whose gripper
+        output opens the hook; its COMMAND_ACK is reported when it arrives (``_on_ack``)."""
         if self.target is None:
             return False
         log.info("vehicle %d: -> payload release (DO_GRIPPER)", self.vehicle_id)
