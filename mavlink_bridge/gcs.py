@@ -84,6 +84,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack.vehicle import FlightStack, Measurements
+from mavlink_bridge.datagrams import DatagramParser, receive_datagrams
 from mavlink_bridge.hil import quat_from_euler
 from mavlink_bridge.params import PARAM_ID_LEN, ParamTable
 from mavlink_bridge.tlog import TlogWriter
@@ -97,7 +98,6 @@ MAVLINK_VERSION_FIELD = 3  # HEARTBEAT.mavlink_version
 MAVLINK2_VERSION = 200  # PROTOCOL_VERSION: version * 100
 MAVLINK1_VERSION = 100
 DISARM_FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2 that forces a disarm (PX4, ArduPilot)
-MAX_DATAGRAM = 65535
 MAX_RX_PER_SERVICE = 64  # bounded work per tick: a flood cannot stall the control loop
 MAX_KNOWN_GCS = 8
 GCS_TIMEOUT_S = 30.0  # simulated seconds of silence after which a ground station is forgotten
@@ -410,7 +410,6 @@ class GcsLink:
             self._sock.close()
             raise
         self._sock.setblocking(False)
-        self._parser = self._new_parser()
         self._gcs: OrderedDict[Address, _Gcs] = OrderedDict()
         self._dest: dict[Address, _Destination] = {}
         self._now_s = 0.0
@@ -433,6 +432,7 @@ class GcsLink:
             ),
             0,
         )  # fmt: skip
+        self._rx = DatagramParser(self.sysid, self.compid, self._stats, "truncated_datagrams")
 
     # --- public ---------------------------------------------------------------------------------
     @property
@@ -531,46 +531,14 @@ class GcsLink:
         self.close()
 
     # --- receive --------------------------------------------------------------------------------
-    def _new_parser(self) -> mavlink.MAVLink:
-        parser = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
-        parser.robust_parsing = True
-        return parser
-
     def _drain(self) -> None:
-        for _ in range(MAX_RX_PER_SERVICE):
-            try:
-                data, addr = self._sock.recvfrom(MAX_DATAGRAM)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError as exc:  # e.g. an ICMP error reported on the socket
-                self._stats["rx_errors"] += 1
-                log.debug("GCS link: receive error %s", exc)
-                continue
-            self._stats["rx_datagrams"] += 1
-            self._on_datagram(data, (str(addr[0]), int(addr[1])))
+        for data, addr in receive_datagrams(self._sock, MAX_RX_PER_SERVICE, self._stats, "rx_errors"):
+            self._on_datagram(data, addr)
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
-        try:
-            msgs = self._parser.parse_buffer(data) or []
-        except Exception as exc:  # the parser must not take the loop down, whatever arrives
-            self._stats["parse_errors"] += 1
-            log.warning("GCS link: unparseable datagram from %s: %s", addr, exc)
-            self._parser = self._new_parser()
-            return
-        if self._parser.buf_len() > 0:  # a datagram carries whole messages: a leftover is garbage
-            self._stats["truncated_datagrams"] += 1
-            self._parser = self._new_parser()
-        good = 0
+        msgs = self._rx.parse(data, addr)
         for m in msgs:
             kind = m.get_type()
-            if kind == "BAD_DATA":
-                self._stats["bad_data"] += 1
-                continue
-            if kind.startswith("UNKNOWN"):
-                self._stats["unknown_messages"] += 1
-                continue
-            good += 1
-            self._stats["rx_messages"] += 1
             if self.tlog is not None:
                 self.tlog.write(self._tlog_stamp(), m.get_msgbuf())
             self._note_gcs(addr, m)
@@ -583,7 +551,7 @@ class GcsLink:
             except Exception:
                 self._stats["handler_errors"] += 1
                 log.exception("GCS link: error handling %s from %s", kind, addr)
-        if not good:
+        if not msgs:
             self._stats["garbage_datagrams"] += 1
             log.debug("GCS link: %d garbage bytes from %s", len(data), addr)
 

@@ -65,6 +65,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack import laws
 from flightstack.loop_gains import Airframe, loop_gains
+from mavlink_bridge.datagrams import DatagramParser, receive_datagrams
 from sim_plant.plant import Plant
 from ycable.config import Gains, VehicleParams
 from ycable.kinematics import euler_from_quat, quat_from_euler
@@ -136,7 +137,6 @@ MAVLINK_VERSION_FIELD = 3
 MIN_INTERVAL_US = 1000
 INTERVAL_DISABLE = -1.0
 INTERVAL_DEFAULT = 0.0
-MAX_DATAGRAM = 65535
 MAX_RX_PER_SERVICE = 64
 STATUSTEXT_LEN = 50
 HASH_LEN = 8
@@ -194,7 +194,6 @@ class Px4Vehicle:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setblocking(False)
         self._sock.bind(bind)
-        self._parser = self._new_parser()
         self._packer = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=self.compid)
 
         # --- commander state ---
@@ -213,6 +212,7 @@ class Px4Vehicle:
             ),
             0,
         )  # fmt: skip
+        self._rx = DatagramParser(sysid, self.compid, self.stats, "parse_errors")
 
         # --- telemetry schedule ---
         self.intervals_s: dict[int, float] = dict(DEFAULT_INTERVALS_S)
@@ -510,42 +510,13 @@ class Px4Vehicle:
         return mavlink.MAV_RESULT_ACCEPTED
 
     # --- receive ----------------------------------------------------------------------------------------
-    def _new_parser(self) -> mavlink.MAVLink:
-        parser = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPID)
-        parser.robust_parsing = True
-        return parser
-
     def _drain(self) -> None:
-        for _ in range(MAX_RX_PER_SERVICE):
-            try:
-                data, addr = self._sock.recvfrom(MAX_DATAGRAM)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:  # e.g. ICMP port unreachable from an earlier send
-                self.stats["tx_errors"] += 1
-                continue
-            self.stats["rx_datagrams"] += 1
-            self._on_datagram(data, (str(addr[0]), int(addr[1])))
+        for data, addr in receive_datagrams(self._sock, MAX_RX_PER_SERVICE, self.stats, "tx_errors"):
+            self._on_datagram(data, addr)
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
-        try:
-            msgs = self._parser.parse_buffer(data) or []
-        except Exception:  # whatever arrives, the parser must not take the loop down
-            self.stats["parse_errors"] += 1
-            self._parser = self._new_parser()
-            return
-        if self._parser.buf_len() > 0:  # a datagram carries whole messages: a leftover is garbage
-            self.stats["parse_errors"] += 1
-            self._parser = self._new_parser()
-        for m in msgs:
+        for m in self._rx.parse(data, addr):
             kind = m.get_type()
-            if kind == "BAD_DATA":
-                self.stats["bad_data"] += 1
-                continue
-            if kind.startswith("UNKNOWN"):
-                self.stats["unknown_messages"] += 1
-                continue
-            self.stats["rx_messages"] += 1
             self._peer = addr
             try:
                 if kind == "SET_ATTITUDE_TARGET":
