@@ -129,10 +129,10 @@ def test_lockstep_delivery_rule_200_ticks() -> None:
     """Each vehicle in its own thread: publish tick k, then use the peer's packet of tick k-1.
 
     Lockstep links block when congested: with zenoh's drop policy this test lost a sample in about
-    1 run of 100 on this 2-core machine (its tx task not scheduled within wait_before_drop), see
-    bench/zenoh_loss.py."""
+    1 run of 100 on this 2-core machine (its tx task not scheduled within wait_before_drop), and so did
+    the burst of 7 packets in the restart test below, see bench/zenoh_loss.py."""
     n_ticks = 200
-    with link_pair(block_when_congested=True) as (a, b):
+    with link_pair() as (a, b):  # the default: lossless (blocking) links
         errors: list[str] = []
 
         def vehicle(link: ZenohPeerLink) -> None:

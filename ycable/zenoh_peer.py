@@ -98,7 +98,7 @@ class ZenohConfig:
     multicast_scouting: bool = False  # off: only the explicit endpoints are used
     connect_retry_ms: int = 100  # first retry period while the connect endpoint is not up (doubles to 1 s)
     lease_ms: int | None = None  # announced lease: a frozen process is declared lost after it (zenoh: 10 s)
-    block_when_congested: bool = False  # False: a full tx queue drops the sample instead of blocking the loop
+    block_when_congested: bool = True  # lossless (lockstep); False: a full tx queue drops the sample (real time)
     extra: dict[str, Any] = field(default_factory=dict)  # further config keys, e.g. TLS, auth (JSON values)
 
     def __post_init__(self) -> None:
