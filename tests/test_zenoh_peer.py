@@ -283,12 +283,14 @@ def test_clean_close_gives_loss_and_a_restarted_peer_is_accepted_again() -> None
     lost: list[float] = []
     with ZenohPeerLink(1, c1, on_peer_lost=lambda: lost.append(time.time())) as a:
         b = ZenohPeerLink(2, c2)
-        assert a.wait_for_peer(5.0) and b.wait_for_peer(5.0) and a.peer_alive
-        for k in range(-1, 6):
-            b.publish(packet(2, k))
-        assert_same(a.receive(5), packet(2, 5))
-        t_close = time.time()
-        b.close()
+        try:  # a failure before the close must not leave b's session open: it keeps pytest from exiting
+            assert a.wait_for_peer(5.0) and b.wait_for_peer(5.0) and a.peer_alive
+            for k in range(-1, 6):
+                b.publish(packet(2, k))
+            assert_same(a.receive(5), packet(2, 5))
+        finally:
+            t_close = time.time()
+            b.close()
         assert wait_until(lambda: not a.peer_alive, 2.0)
         print(f"close -> liveliness DELETE: {(a.peer_lost_wall_time - t_close) * 1e3:.2f} ms")  # type: ignore[operator]
         assert len(lost) == 1 and a.stats()["peer_lost_events"] == 1
