@@ -18,10 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ycable.config import CONFIG_DIR, load_gains, load_vehicle
-from ycable.scenario import load_scenario
-from ycable.sim import RunResult, Simulation
-from ycable.sitl_offboard import run_sitl_offboard
+from ground.config import load_gains, load_vehicle
+from ground.config_file import CONFIG_DIR
+from ground.scenario import load_scenario
+from ycable.harness.sim import Simulation
+from ycable.launcher.sitl_offboard import run_sitl_offboard
+from ycable.outputs.result import RunResult
 
 SETTLE_S = 10.0
 

@@ -11,9 +11,9 @@ from dataclasses import replace
 
 import numpy as np
 
+from ground.config import load_vehicle
 from sim_plant import dynamics as dyn
 from sim_plant.plant import param_vector
-from ycable.config import load_vehicle
 
 P1, P2 = (0.0, 0.0, -1.0), (0.0, -1.0, -1.0)
 

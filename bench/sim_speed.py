@@ -12,9 +12,9 @@ import resource
 import statistics
 import time
 
-from ycable.config import load_gains, load_vehicle
-from ycable.scenario import load_scenario
-from ycable.sim import Simulation
+from ground.config import load_gains, load_vehicle
+from ground.scenario import load_scenario
+from ycable.harness.sim import Simulation
 
 
 def main() -> None:

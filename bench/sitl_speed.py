@@ -13,7 +13,7 @@ import json
 import tempfile
 from pathlib import Path
 
-from ycable.sitl import run_sitl
+from ycable.launcher.sitl import run_sitl
 
 
 def main() -> None:

@@ -5,7 +5,7 @@ Each run opens a fresh pair of peer-mode links on loopback, and two threads play
 tick k, then wait for the peer's packet of tick k-1, with ``--work-us`` of Python work per tick (a
 flight-stack tick) and ``--hogs`` busy processes alongside (a loaded CI machine). A sample zenoh
 dropped shows as a packet that never arrived. The SITL flight stacks use the blocking policy
-(``ycable.sitl_flightstack.zenoh_config``); ``ycable offboard`` keeps the drop policy.
+(``ycable.harness.flightstack_process.zenoh_config``); ``ycable offboard`` keeps the drop policy.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import socket
 import threading
 import time
 
-from flightstack.peer import PeerPacket
-from ycable.zenoh_peer import ZenohPeerLink, peer_endpoints
+from ground.peer_packet import PeerPacket
+from zenoh_link.peer_link import ZenohPeerLink, peer_endpoints
 
 
 def free_base_port() -> int:

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ycable.kinematics import quat_from_euler
+from ground.kinematics import quat_from_euler
 
 THRUST_PX4 = "thrust"  # normalized collective thrust (PX4; ArduPilot with GUID_OPTIONS bit 3)
 THRUST_CLIMB_RATE = "climb_rate"  # ArduPilot's default: 0.5 = no climb

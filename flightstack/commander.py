@@ -16,7 +16,8 @@ from enum import Enum
 import numpy as np
 
 from flightstack.external_reference import ExternalReference
-from flightstack.trajectory import CH_L, CH_X, CH_Y, CH_YAW, CH_Z, Trajectory
+from flightstack.trajectory import Trajectory
+from ground.reference import CH_L, CH_X, CH_Y, CH_YAW, CH_Z
 
 PEAK_RATE = 1.875  # a quintic rest-to-rest move of size d over T peaks at 1.875 d/T ...
 PEAK_ACC = 5.7735  # ... and at 5.7735 d/T^2 in acceleration

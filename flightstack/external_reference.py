@@ -14,7 +14,8 @@ import math
 
 import numpy as np
 
-from flightstack.trajectory import CH_L, CH_X, CH_Y, CH_YAW, CH_Z, Trajectory
+from flightstack.trajectory import Trajectory
+from ground.reference import CH_L, CH_X, CH_Y, CH_YAW, CH_Z
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits (MAVLink POSITION_TARGET_TYPEMASK)
 IGNORE_X, IGNORE_Y, IGNORE_Z = 1, 2, 4

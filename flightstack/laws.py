@@ -13,7 +13,8 @@ import math
 import numpy as np
 from numba import njit
 
-from ycable import kinematics as kin
+from ground import kinematics as kin
+from ground.numerics import all_finite
 
 PSI, X, Y, Z = 0, 1, 2, 3
 PHI, THETA = 0, 1
@@ -23,16 +24,6 @@ PHI, THETA = 0, 1
 def wrap_pi(a: float) -> float:
     """Angle wrapped to [-pi, pi): yaw errors must not jump by 2 pi."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-@njit(cache=True)
-def all_finite(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> bool:
-    """True if every element of the four arrays is finite (one compiled call per measurement)."""
-    for arr in (a, b, c, d):
-        for v in arr.flat:
-            if not math.isfinite(v):
-                return False
-    return True
 
 
 @njit(cache=True)

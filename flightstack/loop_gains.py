@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from ycable.airframe import allocation_matrix
-from ycable.config import ETA_CHANNELS, XI_CHANNELS, Gains, VehicleParams
+from ground.airframe import allocation_matrix
+from ground.config import ETA_CHANNELS, XI_CHANNELS, Gains, VehicleParams
 
 
 def zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -14,7 +14,8 @@ import math
 
 import numpy as np
 
-from flightstack.trajectory import CH_X, CH_Z, Trajectory
+from flightstack.trajectory import Trajectory
+from ground.reference import CH_X, CH_Z
 
 
 class MissionClock:

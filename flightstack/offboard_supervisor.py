@@ -27,7 +27,7 @@ import logging
 from dataclasses import dataclass, field
 from enum import Enum
 
-from flightstack.peer import STATUS_ARMED, STATUS_ENGAGED, STATUS_HANDED_BACK, STATUS_TELEMETRY_OK
+from ground.peer_packet import STATUS_ARMED, STATUS_ENGAGED, STATUS_HANDED_BACK, STATUS_TELEMETRY_OK
 
 log = logging.getLogger(__name__)
 

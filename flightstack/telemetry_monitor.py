@@ -23,7 +23,7 @@ from collections import deque
 import numpy as np
 
 from flightstack.vehicle import Measurements
-from ycable.kinematics import euler_from_quat, rot_body_to_ned
+from ground.kinematics import euler_from_quat, rot_body_to_ned
 
 QUAT_NORM_TOL = 0.1  # |q| outside 1 +- this is corrupt, not rounding
 POSITION = "LOCAL_POSITION_NED"

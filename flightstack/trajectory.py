@@ -13,37 +13,10 @@ i.e. the path is a circle of radius R flown along the formation's heading x_L1 (
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numba import njit
 
-CHANNELS = ("x", "y", "z", "yaw", "formation_size")
-CH_X, CH_Y, CH_Z, CH_YAW, CH_L = range(5)
-KIND_STEP, KIND_RAMP = 0, 1
-KINDS = ("step", "ramp")
-
-
-@dataclass(frozen=True)
-class Segment:
-    channel: str
-    kind: str
-    start_s: float
-    duration_s: float
-    change: float
-
-
-@dataclass(frozen=True)
-class ReferenceSpec:
-    """Vehicle 1's global reference as data (from the scenario file)."""
-
-    x_m: float
-    y_m: float
-    z_m: float
-    yaw_rad: float
-    formation_size_m: float
-    orbit_radius_m: float = 0.0
-    segments: tuple[Segment, ...] = ()
+from ground.reference import CH_X, CH_Y, CH_YAW, CHANNELS, KIND_STEP, KINDS, ReferenceSpec
 
 
 @njit(cache=True)

@@ -16,9 +16,11 @@ import numpy as np
 
 from flightstack import laws
 from flightstack.loop_gains import Airframe, loop_gains, zoh
-from flightstack.peer import PeerLink, PeerPacket
-from flightstack.trajectory import CH_L, CH_X, CH_Y, CH_YAW, CH_Z, Trajectory
-from ycable.config import Gains, VehicleParams
+from flightstack.peer import PeerLink
+from flightstack.trajectory import Trajectory
+from ground.config import Gains, VehicleParams
+from ground.peer_packet import PeerPacket
+from ground.reference import CH_L, CH_X, CH_Y, CH_YAW, CH_Z
 
 log = logging.getLogger(__name__)
 
@@ -173,6 +175,14 @@ class FlightStack:
         self._attitude_tick()
         self.tick += 1
         return self.motors
+
+    def log_row(self, out: np.ndarray) -> None:
+        """One stack row of :mod:`ground.log_rows`: thrust command, the six UDE estimates, xi_d, L_d."""
+        out[0] = self.conv[0]
+        out[1:5] = self.f_hat_xi
+        out[5:7] = self.f_hat_eta
+        out[7:11] = self.xi_d  # vehicle 1: its global reference (psi = delta_d, x, y, z)
+        out[11] = self.formation_size[0]
 
     def close_by_autopilot(self, channel: int) -> None:
         """No UDE on xi channel ``channel`` (0 psi .. 3 z): the autopilot closes that loop itself (e.g.

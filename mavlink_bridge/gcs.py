@@ -84,6 +84,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack.vehicle import FlightStack, Measurements
+from ground.sitl_config import GCS_STREAMS
 from mavlink_bridge.datagrams import DatagramParser, receive_datagrams
 from mavlink_bridge.hil import quat_from_euler
 from mavlink_bridge.params import PARAM_ID_LEN, ParamTable
@@ -141,15 +142,8 @@ DEFAULT_STREAM_RATES_HZ: dict[str, float] = {
     "SYS_STATUS": 1.0,
     "NAMED_VALUE_FLOAT": 10.0,
 }
-STREAM_IDS: dict[str, int] = {
-    "ATTITUDE": MSG_ATTITUDE,
-    "ATTITUDE_QUATERNION": MSG_ATTITUDE_QUATERNION,
-    "LOCAL_POSITION_NED": MSG_LOCAL_POSITION_NED,
-    "ATTITUDE_TARGET": MSG_ATTITUDE_TARGET,
-    "POSITION_TARGET_LOCAL_NED": MSG_POSITION_TARGET_LOCAL_NED,
-    "SYS_STATUS": MSG_SYS_STATUS,
-    "NAMED_VALUE_FLOAT": MSG_NAMED_VALUE_FLOAT,
-}
+STREAM_IDS: dict[str, int] = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in GCS_STREAMS}
+assert set(DEFAULT_STREAM_RATES_HZ) == set(GCS_STREAMS), "a default rate for every stream"
 NAMED_VALUES = (
     "L", "L_D", "FYAW", "ALPHA", "BETA", "TENSION",
     "UDE_X", "UDE_Y", "UDE_Z", "UDE_PSI", "UDE_PHI", "UDE_THE", "PEER_MISS", "HOLDING",

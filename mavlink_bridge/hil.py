@@ -19,9 +19,9 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from ground import kinematics as kin
+from ground.kinematics import quat_from_euler
 from mavlink_bridge.tlog import TlogWriter
-from ycable import kinematics as kin
-from ycable.kinematics import quat_from_euler
 
 log = logging.getLogger(__name__)
 

@@ -1,10 +1,10 @@
-"""The flight stack's tunable parameters as a typed, PX4-style table bound to :class:`ycable.config.Gains`.
+"""The flight stack's tunable parameters as a typed, PX4-style table bound to :class:`ground.config.Gains`.
 
 A ground station sees the gains of ``configs/gains.toml`` under PX4-style names (at most 16
 characters, the length of MAVLink's ``param_id``), all as ``MAV_PARAM_TYPE_REAL32``. Every change is
 checked before it can reach the controller: the name must exist, the value must be a finite number in
 the parameter's range, the parameter must be writable, and the resulting gains must still satisfy
-Stability Condition 1 (``ycable.config.check_stability_condition``) and the table's consistency rules
+Stability Condition 1 (``ground.config.check_stability_condition``) and the table's consistency rules
 (thrust bounds ordered, each UDE time constant ``epsilon * T*`` at least ``MIN_UDE_TICKS`` periods of
 its loop, so the discrete UDE stays a well-resolved low-pass filter). A refused change leaves the
 table as it was. The table never touches the flight stack itself: ``set`` returns the new ``Gains``
@@ -28,7 +28,8 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from ycable.config import ETA_CHANNELS, XI_CHANNELS, ConfigError, Gains, check_stability_condition, load_gains
+from ground.config import ETA_CHANNELS, XI_CHANNELS, Gains, check_stability_condition, load_gains
+from ground.config_file import ConfigError
 
 PARAM_ID_LEN = 16  # MAVLink param_id: char[16], not null-terminated when exactly 16 long
 MAV_PARAM_TYPE_REAL32 = mavlink.MAV_PARAM_TYPE_REAL32

@@ -26,8 +26,8 @@ import math
 import numpy as np
 from numba import njit
 
-from ycable.airframe import MOTOR_DIR_X, MOTOR_DIR_Y, MOTOR_SPIN_SIGN, MOTOR_YAW_SIGN
-from ycable.kinematics import euler_rates, rot_body_to_ned
+from ground.airframe import MOTOR_DIR_X, MOTOR_DIR_Y, MOTOR_SPIN_SIGN, MOTOR_YAW_SIGN
+from ground.kinematics import euler_rates, rot_body_to_ned
 
 # --- state layout -------------------------------------------------------------------------------
 QUAD_STRIDE = 16
@@ -421,7 +421,6 @@ def commands_to_speeds(commands: np.ndarray, w_cmd: np.ndarray, i: int, w_max: f
         w_cmd[4 * i + j] = w_max * c
 
 
-TRUTH_SIZE = 33
 
 
 @njit(cache=True)

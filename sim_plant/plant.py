@@ -11,8 +11,9 @@ import math
 
 import numpy as np
 
+from ground.config import VehicleParams
+from ground.log_rows import TRUTH_SIZE
 from sim_plant import dynamics as dyn
-from ycable.config import VehicleParams
 
 FAULT_REASONS = {
     dyn.STATUS_NON_FINITE: "the state became non-finite",
@@ -157,8 +158,14 @@ class Plant:
         return out
 
     def truth_row(self, out: np.ndarray) -> None:
-        """Fill ``out`` (dynamics.TRUTH_SIZE) with the logged ground truth (see dynamics.truth_row)."""
+        """Fill ``out`` (TRUTH_SIZE) with the logged ground truth (see dynamics.truth_row)."""
         dyn.truth_row(self.y, self.diag, self.vehicle.mass_kg, out)
+
+    def log_row(self, out: np.ndarray) -> None:
+        """One plant row of :mod:`ground.log_rows`: time, ground truth, slack flag."""
+        out[0] = self.t_s
+        self.truth_row(out[1 : 1 + TRUTH_SIZE])
+        out[1 + TRUTH_SIZE] = 1.0 if self.slack else 0.0
 
     @property
     def alpha(self) -> float:

@@ -65,10 +65,10 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack import laws
 from flightstack.loop_gains import Airframe, loop_gains
+from ground.config import Gains, VehicleParams
+from ground.kinematics import euler_from_quat, quat_from_euler
 from mavlink_bridge.datagrams import DatagramParser, receive_datagrams
 from sim_plant.plant import Plant
-from ycable.config import Gains, VehicleParams
-from ycable.kinematics import euler_from_quat, quat_from_euler
 
 log = logging.getLogger(__name__)
 

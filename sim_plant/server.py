@@ -19,13 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ground.config import Gains, VehicleParams
+from ground.kinematics import rot_body_to_ned
+from ground.log_rows import PLANT_ROW
+from ground.scenario import Scenario
+from ground.sitl_config import SitlConfig
 from mavlink_bridge import hil
 from mavlink_bridge.hil import MavlinkStream
 from sim_plant.plant import Plant, PlantFault
-from ycable.config import Gains, VehicleParams
-from ycable.kinematics import rot_body_to_ned
-from ycable.scenario import Scenario
-from ycable.sitl_config import SitlConfig
 
 log = logging.getLogger("sim_plant")
 
@@ -189,7 +190,7 @@ class PlantServer:
         t_us = self._clock_us()
         p = self.plant
         pos, vel_ned, eul, om, acc_b, vel_b = self._scratch
-        for link in reversed(self.links):  # vehicle 2 first: its stack runs on the other CPU (ycable.sitl._pin)
+        for link in reversed(self.links):  # vehicle 2 first: the launcher pins its stack to the other CPU
             if link.lost or link.stream is None:
                 continue
             i = link.index
@@ -226,7 +227,6 @@ class PlantServer:
         """Lockstep until the scenario's end; returns the plant's statistics."""
         sc = self.scenario
         n_steps = int(round(sc.duration_s * self.exchange_hz))
-        from ycable.sim import PLANT_ROW, plant_row  # the log-row layout shared with the in-process harness
 
         rows = np.full((n_steps // self.log_every + 1, PLANT_ROW), np.nan)
         # the scenario's scheduled release, at the same step boundary as the in-process harness's
@@ -239,7 +239,7 @@ class PlantServer:
             self._send_sensors(k)
             self.t_sensors_s += time.perf_counter() - t0
             if k % self.log_every == 0:
-                plant_row(self.plant, rows[row])
+                self.plant.log_row(rows[row])
                 row += 1
             t0 = time.perf_counter()
             self._event = None

@@ -25,12 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ground.config import Gains, VehicleParams
+from ground.log_rows import PLANT_ROW
+from ground.scenario import Scenario
+from ground.sitl_config import SitlConfig
 from sim_plant.arducopter_vehicle import ArduCopterVehicle
 from sim_plant.plant import Plant, PlantFault
 from sim_plant.px4_vehicle import Px4Vehicle
-from ycable.config import Gains, VehicleParams
-from ycable.scenario import Scenario
-from ycable.sitl_config import SitlConfig
 
 log = logging.getLogger("sim_plant")
 
@@ -114,7 +115,6 @@ class VehicleModeServer:
 
     def run(self) -> dict[str, object]:
         """Loop until SIGTERM/SIGINT, a plant fault or ``max_duration_s``; writes rows and stats."""
-        from ycable.sim import PLANT_ROW, plant_row  # the log-row layout shared with the other harnesses
 
         rows = np.full((ROWS_CHUNK, PLANT_ROW), np.nan)
         n_rows = 0
@@ -135,7 +135,7 @@ class VehicleModeServer:
                     if k % self.log_every == 0:
                         if n_rows == rows.shape[0]:
                             rows = np.vstack([rows, np.full((ROWS_CHUNK, PLANT_ROW), np.nan)])
-                        plant_row(self.plant, rows[n_rows])
+                        self.plant.log_row(rows[n_rows])
                         rows[n_rows, 0] = t  # boot time: the clock the vehicles' telemetry carries
                         n_rows += 1
                     try:

@@ -10,7 +10,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from ycable.sitl import free_ports
+from ycable.launcher.sitl import free_ports
 
 REPO = Path(__file__).resolve().parents[1]
 N_PORTS = 9  # sitl.toml's ports of one run (SitlConfig.all_ports)
@@ -44,7 +44,7 @@ def vehicle_mode_plant(tmp_path: Path, com_of_loss_t_s: float, duration_s: float
     """``python -m sim_plant scenario1 --vehicle-mode`` on free ports, stopped whatever happens."""
     ports = free_ports(N_PORTS)
     out, stderr_path = tmp_path / "run", tmp_path / "plant.stderr.log"
-    argv = [sys.executable, "-m", "sim_plant", "scenario1", "--out", str(out), "--vehicle-mode", "--duration",
+    argv = [sys.executable, "-m", "ycable", "plant", "scenario1", "--out", str(out), "--vehicle-mode", "--duration",
             str(duration_s), "--com-of-loss-t", str(com_of_loss_t_s), "--ports", ",".join(map(str, ports))]  # fmt: skip
     with stderr_path.open("wb") as err:
         proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)

@@ -13,6 +13,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 from test_px4_vehicle import LEVEL_Q, Rig, _trim_roll
 
+from ground.kinematics import quat_from_euler
 from sim_plant.arducopter_vehicle import (
     BRAKE,
     GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST,
@@ -21,7 +22,6 @@ from sim_plant.arducopter_vehicle import (
     LOITER,
     ArduCopterVehicle,
 )
-from ycable.kinematics import quat_from_euler
 
 CLIMB_UP, CLIMB_DOWN = 2.5, 1.5
 

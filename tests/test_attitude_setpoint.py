@@ -20,7 +20,7 @@ from flightstack.attitude_setpoint import (
     collective_thrust,
     limit_tilt,
 )
-from ycable.kinematics import euler_from_quat, quat_from_euler
+from ground.kinematics import euler_from_quat, quat_from_euler
 
 MASS, G = 1.0, 9.8
 TILT = math.radians(35.0)

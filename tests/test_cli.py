@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ycable import cli, output
-from ycable.config import CONFIG_DIR
-from ycable.sim import COLUMNS
+from ground.config_file import CONFIG_DIR
+from ground.log_rows import COLUMNS
+from ycable import cli
+from ycable.outputs import run_folder as output
 
 DURATION_S = 2.0
 LOG_HZ = 125.0  # scenario4's log rate
@@ -43,7 +44,7 @@ def _broken_scenario(tmp_path: Path, old: str, new: str) -> Path:
 def _console_script() -> list[str]:
     """The installed ``ycable`` entry point next to the interpreter, else ``python -m ycable.cli``."""
     script = Path(sys.executable).parent / "ycable"
-    return [str(script)] if script.exists() else [sys.executable, "-m", "ycable.cli"]
+    return [str(script)] if script.exists() else [sys.executable, "-m", "ycable"]
 
 
 def test_sim_writes_run_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from flightstack.commander import Commander, CommandLimits, Mode, Quintic
-from flightstack.trajectory import CH_L, CH_X, CH_YAW, CH_Z, Trajectory
-from ycable.scenario import load_scenario
+from flightstack.trajectory import Trajectory
+from ground.reference import CH_L, CH_X, CH_YAW, CH_Z
+from ground.scenario import load_scenario
 
 DT = 0.004
 

@@ -9,8 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from ycable.config import CONFIG_DIR, ConfigError, Gains, VehicleParams, load_gains, load_vehicle
-from ycable.scenario import SCENARIO_DIR, Scenario, load_scenario
+from ground.config import Gains, VehicleParams, load_gains, load_vehicle
+from ground.config_file import CONFIG_DIR, ConfigError
+from ground.scenario import SCENARIO_DIR, Scenario, load_scenario
 
 GAINS_TEXT = (CONFIG_DIR / "gains.toml").read_text()
 VEHICLE_TEXT = (CONFIG_DIR / "vehicle.toml").read_text()

@@ -20,8 +20,9 @@ from flightstack.external_reference import (
     IGNORE_Z,
     ExternalReference,
 )
-from flightstack.trajectory import CH_L, CH_X, CH_Y, CH_YAW, CH_Z, Trajectory
-from ycable.scenario import load_scenario
+from flightstack.trajectory import Trajectory
+from ground.reference import CH_L, CH_X, CH_Y, CH_YAW, CH_Z
+from ground.scenario import load_scenario
 
 POSITION_ONLY = IGNORE_VX | IGNORE_VY | IGNORE_VZ | IGNORE_AX | IGNORE_AY | IGNORE_AZ | IGNORE_YAW_RATE
 VELOCITY_ONLY = IGNORE_X | IGNORE_Y | IGNORE_Z | IGNORE_AX | IGNORE_AY | IGNORE_AZ | IGNORE_YAW_RATE

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 
 from flightstack import laws
-from flightstack.peer import InProcessPeerBus, PeerLink, PeerPacket
+from flightstack.peer import InProcessPeerBus, PeerLink
 from flightstack.trajectory import Trajectory
 from flightstack.vehicle import FlightStack, Measurements
+from ground.config import Gains, load_gains, load_vehicle
+from ground.peer_packet import PeerPacket
+from ground.scenario import load_scenario
 from sim_plant.plant import Plant
-from ycable.config import Gains, load_gains, load_vehicle
-from ycable.scenario import load_scenario
 
 VEHICLE = load_vehicle()
 GAINS = load_gains()
@@ -55,7 +56,7 @@ def _assert_same_state(fs: FlightStack, snap: dict[str, object]) -> None:
 
 
 class Rig:
-    """Plant + two flight stacks + in-process bus, stepped as ycable.sim.Simulation does."""
+    """Plant + two flight stacks + in-process bus, stepped as ycable.harness.sim.Simulation does."""
 
     def __init__(
         self,

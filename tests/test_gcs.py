@@ -18,6 +18,8 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from ground.config import load_gains, load_vehicle
+from ground.scenario import load_scenario
 from mavlink_bridge.gcs import (
     DISARM_FORCE_MAGIC,
     MSG_PROTOCOL_VERSION,
@@ -27,9 +29,7 @@ from mavlink_bridge.gcs import (
     GcsLink,
 )
 from mavlink_bridge.params import ParamTable
-from ycable.config import load_gains, load_vehicle
-from ycable.scenario import load_scenario
-from ycable.sim import Simulation
+from ycable.harness.sim import Simulation
 
 SYSID = 1
 GCS_SYSID, GCS_COMPID = 255, mavlink.MAV_COMP_ID_MISSIONPLANNER

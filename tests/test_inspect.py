@@ -26,7 +26,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from mavlink_bridge.gcs import NAMED_VALUES
-from ycable.inspector import KNOWN_NAMES, InspectorState, Screen, main, register_inspect, run
+from ycable.cli import main as ycable_main
+from ycable.tools.inspector import KNOWN_NAMES, InspectorState, Screen, register_inspect, run
 
 REPO = Path(__file__).resolve().parents[1]
 ARMED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -276,7 +277,7 @@ def test_live_udp_shows_both_vehicles(senders: int) -> None:
 
 
 def test_ctrl_c_stops_a_live_session_cleanly(senders: int) -> None:
-    cmd = [sys.executable, "-m", "ycable.inspector", f"udpin:127.0.0.1:{senders}", "--refresh", "0.2"]
+    cmd = [sys.executable, "-m", "ycable", "inspect", f"udpin:127.0.0.1:{senders}", "--refresh", "0.2"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None
@@ -376,7 +377,7 @@ def test_replay_duration_is_log_time_and_blocks_are_printed_per_refresh(tlog: Pa
 
 def test_python_m_ycable_inspect_replays_a_tlog(tlog: Path) -> None:
     res = subprocess.run(
-        [sys.executable, "-m", "ycable.inspector", str(tlog), "--once"],
+        [sys.executable, "-m", "ycable", "inspect", str(tlog), "--once"],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -395,6 +396,6 @@ def test_register_inspect_plugs_into_a_ycable_style_parser(tlog: Path, capsys: p
     check_replay(capsys.readouterr().out)
     live = parser.parse_args(["inspect", "--duration", "2", "--replay-speed", "0"])
     assert live.connection == "udpin:127.0.0.1:14550" and live.duration == 2.0 and not live.once
-    assert main([str(tlog.with_name("missing.tlog")), "--once"]) == 2
+    assert ycable_main(["inspect", str(tlog.with_name("missing.tlog")), "--once"]) == 2
     assert "missing.tlog" in capsys.readouterr().err
-    assert main(["--replay-speed", "-1"]) == 2
+    assert ycable_main(["inspect", "--replay-speed", "-1"]) == 2

@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flightstack import laws
-from ycable.airframe import allocation_matrix
-from ycable.config import load_vehicle
+from ground.airframe import allocation_matrix
+from ground.config import load_vehicle
 
 PSI, X, Y, Z = 0, 1, 2, 3
 

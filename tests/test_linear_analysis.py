@@ -2,8 +2,8 @@
 
 import pytest
 
-from ycable.config import load_gains
-from ycable.linear_analysis import closed_loop_matrix, spectral_abscissa
+from ground.config import load_gains
+from ycable.tools.linear_analysis import closed_loop_matrix, spectral_abscissa
 
 EPSILONS = (0.5, 1.0, 2.0, 5.0)
 

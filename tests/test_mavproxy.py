@@ -29,9 +29,9 @@ from pathlib import Path
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from ground.config import load_gains
 from mavlink_bridge.params import FORM_L, ParamTable
-from ycable.config import load_gains
-from ycable.sitl import SitlRun, run_sitl
+from ycable.launcher.sitl import SitlRun, run_sitl
 
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"  # installed by the Makefile (pip --no-deps MAVProxy)
 DURATION_S = 40.0  # simulated; at SPEED that is 10 s of wall time, MAVProxy needs a few after the first HEARTBEAT

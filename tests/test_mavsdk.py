@@ -24,8 +24,8 @@ from mavsdk.plugins.telemetry import FlightMode, Telemetry
 from processes import VehicleProcess, vehicle_mode_plant
 from pymavlink.dialects.v20 import common as mavlink
 
-from ycable.config import load_vehicle
-from ycable.scenario import load_scenario
+from ground.config import load_vehicle
+from ground.scenario import load_scenario
 
 REPO = Path(__file__).resolve().parents[1]
 COM_OF_LOSS_T_S = 1.0

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from flightstack.mission_clock import MissionClock
-from flightstack.trajectory import CH_L, CH_X, CH_YAW, CH_Z, Trajectory
-from ycable.scenario import load_scenario
+from flightstack.trajectory import Trajectory
+from ground.reference import CH_L, CH_X, CH_YAW, CH_Z
+from ground.scenario import load_scenario
 
 SCENARIO = load_scenario("scenario1")
 DURATION_S = SCENARIO.duration_s  # 80 s

@@ -10,9 +10,9 @@ from pathlib import Path
 
 from processes import stop
 
-from ycable.config import CONFIG_DIR
-from ycable.sitl import free_ports
-from ycable.sitl_config import load_sitl
+from ground.config_file import CONFIG_DIR
+from ground.sitl_config import load_sitl
+from ycable.launcher.sitl import free_ports
 
 REPO = Path(__file__).resolve().parents[1]
 HOST = "127.0.0.1"
@@ -20,7 +20,7 @@ HOST = "127.0.0.1"
 
 def offboard(tmp_path: Path, *args: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
     sitl = load_sitl().with_all_ports(free_ports(len(load_sitl().all_ports())))
-    argv = [sys.executable, "-m", "ycable.offboard_main", "--instance", "0", "--out", str(tmp_path / "out"),
+    argv = [sys.executable, "-m", "ycable", "offboard", "--instance", "0", "--out", str(tmp_path / "out"),
             "--ports", ",".join(map(str, sitl.all_ports())), *args]  # fmt: skip
     return subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
 
@@ -54,11 +54,11 @@ def test_the_wrong_autopilot_is_refused(tmp_path: Path) -> None:
     """A PX4 vehicle on the link but --autopilot ardupilot: its modes would mean something else. Exit 3."""
     sitl = load_sitl().with_all_ports(free_ports(len(load_sitl().all_ports())))
     ports = ",".join(map(str, sitl.all_ports()))
-    plant = subprocess.Popen([sys.executable, "-m", "sim_plant", "scenario1", "--vehicle-mode", "--out",
+    plant = subprocess.Popen([sys.executable, "-m", "ycable", "plant", "scenario1", "--vehicle-mode", "--out",
                               str(tmp_path / "plant"), "--ports", ports, "--duration", "60"], cwd=REPO,
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
     try:
-        argv = [sys.executable, "-m", "ycable.offboard_main", "--instance", "0", "--autopilot", "ardupilot",
+        argv = [sys.executable, "-m", "ycable", "offboard", "--instance", "0", "--autopilot", "ardupilot",
                 "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[0]}", "--out", str(tmp_path / "out"),
                 "--ports", ports]  # fmt: skip
         proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=30)
@@ -75,12 +75,12 @@ def test_one_process_flies_both_vehicles(tmp_path: Path) -> None:
     sitl = load_sitl().with_all_ports(free_ports(len(load_sitl().all_ports())))
     ports = ",".join(map(str, sitl.all_ports()))
     speed = "2"
-    plant = subprocess.Popen([sys.executable, "-m", "sim_plant", "scenario1", "--vehicle-mode", "--out",
+    plant = subprocess.Popen([sys.executable, "-m", "ycable", "plant", "scenario1", "--vehicle-mode", "--out",
                               str(tmp_path / "plant"), "--ports", ports, "--duration", "90", "--speed", speed],
                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                              start_new_session=True)  # fmt: skip
     try:
-        argv = [sys.executable, "-m", "ycable.offboard_main", "--arm", "--exit-at-end", "--duration", "12",
+        argv = [sys.executable, "-m", "ycable", "offboard", "--arm", "--exit-at-end", "--duration", "12",
                 "--speed", speed, "--ports", ports, "--out", str(tmp_path / "out"),
                 "--instance", "0", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[0]}",
                 "--instance", "1", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[1]}"]  # fmt: skip

@@ -1,4 +1,4 @@
-"""Tests of :func:`ycable.offboard_config.load_offboard` on configs/offboard.toml and broken copies of it."""
+"""Tests of :func:`ground.offboard_config.load_offboard` on configs/offboard.toml and broken copies of it."""
 
 from __future__ import annotations
 
@@ -10,8 +10,9 @@ import pytest
 
 from flightstack.attitude_setpoint import SetpointLimits
 from flightstack.offboard_supervisor import OffboardSupervisor
-from ycable.config import CONFIG_DIR, ConfigError, VehicleParams, load_vehicle
-from ycable.offboard_config import OffboardConfig, load_offboard
+from ground.config import VehicleParams, load_vehicle
+from ground.config_file import CONFIG_DIR, ConfigError
+from ground.offboard_config import OffboardConfig, load_offboard
 
 SOURCE = CONFIG_DIR / "offboard.toml"
 TEXT = SOURCE.read_text()

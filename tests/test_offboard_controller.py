@@ -22,15 +22,16 @@ from flightstack.attitude_setpoint import (
     attitude_setpoint,
 )
 from flightstack.mission_clock import MissionClock
-from flightstack.peer import STATUS_ENGAGED, STATUS_TELEMETRY_OK, PeerPacket
 from flightstack.telemetry_monitor import ATTITUDE, MAV_FRAME_BODY_FRD, MAV_FRAME_LOCAL_NED, POSITION, TelemetryMonitor
-from flightstack.trajectory import CH_X, CH_YAW, CH_Z, Trajectory
+from flightstack.trajectory import Trajectory
 from flightstack.vehicle import FlightStack, Measurements
+from ground.config import load_gains
+from ground.kinematics import quat_from_euler
+from ground.offboard_config import load_offboard
+from ground.peer_packet import STATUS_ENGAGED, STATUS_TELEMETRY_OK, PeerPacket
+from ground.reference import CH_X, CH_YAW, CH_Z
+from ground.runconfig import load_run_configs
 from mavlink_bridge.autopilot import set_attitude_target
-from ycable.config import load_gains
-from ycable.kinematics import quat_from_euler
-from ycable.offboard_config import load_offboard
-from ycable.runconfig import load_run_configs
 
 CFGS = load_run_configs("scenario1")
 OCFG = load_offboard()

@@ -27,9 +27,9 @@ import pytest
 from processes import stop
 from pymavlink.dialects.v20 import common as mavlink
 
-from ycable.offboard_config import load_offboard
-from ycable.sitl import free_ports
-from ycable.sitl_config import load_sitl
+from ground.offboard_config import load_offboard
+from ground.sitl_config import load_sitl
+from ycable.launcher.sitl import free_ports
 
 REPO = Path(__file__).resolve().parents[1]
 HOST = "127.0.0.1"
@@ -155,11 +155,11 @@ def flying(tmp_path: Path, scenario: str = "scenario1") -> Iterator[Formation]:
     try:
         f.relay = UdpRelay(sitl.api_remote_ports[0], relay_target)
         f.relay.start()
-        _spawn(f, "plant", [sys.executable, "-m", "sim_plant", scenario, "--vehicle-mode", "--out", str(tmp_path),
+        _spawn(f, "plant", [sys.executable, "-m", "ycable", "plant", scenario, "--vehicle-mode", "--out", str(tmp_path),
                             "--ports", port_arg, "--duration", "120"])  # fmt: skip
         for i, (port, gcs) in enumerate(((relay_target, ["--gcs", f"udpout:{HOST}:{gcs_port}"]),
                                          (sitl.api_remote_ports[1], []))):  # fmt: skip
-            _spawn(f, f"offboard{i + 1}", [sys.executable, "-m", "ycable.offboard_main", "--instance", str(i),
+            _spawn(f, f"offboard{i + 1}", [sys.executable, "-m", "ycable", "offboard", "--instance", str(i),
                                            "--vehicle", f"udpin:{HOST}:{port}", "--arm", "--ports", port_arg,
                                            "--scenario", scenario, "--out", str(tmp_path), *gcs])  # fmt: skip
         f.wait_for("offboard1", "mission clock started", ENGAGE_TIMEOUT_S)
@@ -346,7 +346,7 @@ def test_payload_release_from_the_ground_station_through_the_autopilot(formation
 def test_the_scenarios_scheduled_release_goes_through_vehicle_1s_autopilot(tmp_path: Path) -> None:
     """`[events] release_s` in mission time: vehicle 1's controller (it keeps the mission clock) asks its
     autopilot; the hook opens that long after both vehicles engaged, and the formation flies on."""
-    from ycable.config import CONFIG_DIR
+    from ground.config_file import CONFIG_DIR
 
     release_s = 1.5
     path = tmp_path / "scenario1_release.toml"

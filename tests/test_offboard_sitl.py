@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from ycable.offboard_config import load_offboard
+from ground.offboard_config import load_offboard
 
 REPO = Path(__file__).resolve().parents[1]
 SPEED = 1.0
@@ -28,7 +28,7 @@ SETTLE_S = 10.0  # scenario 1 hovers for its first 10 s: the UDE converges from 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("offboard") / "run"
-    argv = [sys.executable, "-m", "ycable.cli", "sitl", "scenario1", "--offboard", "--speed", str(SPEED),
+    argv = [sys.executable, "-m", "ycable", "sitl", "scenario1", "--offboard", "--speed", str(SPEED),
             "--free-ports", "--out", str(out), "--json", "--no-plots"]  # fmt: skip
     proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-4000:]
@@ -112,7 +112,7 @@ AP_DURATION_S = 25.0  # the hover, the climb and the start of the cruise
 @pytest.fixture(scope="module")
 def ardupilot_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("offboard_ap") / "run"
-    argv = [sys.executable, "-m", "ycable.cli", "sitl", "scenario1", "--offboard", "--autopilot", "ardupilot",
+    argv = [sys.executable, "-m", "ycable", "sitl", "scenario1", "--offboard", "--autopilot", "ardupilot",
             "--duration", str(AP_DURATION_S), "--speed", str(SPEED), "--free-ports", "--out", str(out), "--json",
             "--no-plots"]  # fmt: skip
     proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120)
@@ -161,7 +161,7 @@ def test_ardupilot_dialect_on_the_wire(ardupilot_dir: Path) -> None:
 
 def test_plot_from_the_controllers_ground_station_tlogs(run_dir: Path) -> None:
     """A real flight has no simulator truth: `ycable plot --from-tlog` takes L from the two positions."""
-    from ycable.tlog_result import find_tlogs, result_from_tlogs
+    from ycable.outputs.tlog_result import find_tlogs, result_from_tlogs
 
     tlogs = find_tlogs(run_dir)
     assert [p.name for p in tlogs] == ["offboard1_gcs.tlog", "offboard2_gcs.tlog"]
@@ -171,7 +171,7 @@ def test_plot_from_the_controllers_ground_station_tlogs(run_dir: Path) -> None:
     assert ok.sum() > 500
     assert abs(L[ok][-1] - 0.5) < 0.01 and abs(L_d[ok][-1] - 0.5) < 1e-6  # the shrunk formation, from telemetry
     out = run_dir.parent / "tlog_figures"
-    proc = subprocess.run([sys.executable, "-m", "ycable.cli", "plot", str(run_dir), "--from-tlog", "--out", str(out)],
+    proc = subprocess.run([sys.executable, "-m", "ycable", "plot", str(run_dir), "--from-tlog", "--out", str(out)],
                           cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert (out / "fig_formation.png").stat().st_size > 10_000

@@ -15,7 +15,7 @@ from flightstack.offboard_supervisor import (
     OffboardSupervisor,
     Phase,
 )
-from flightstack.peer import STATUS_ARMED, STATUS_ENGAGED, STATUS_HANDED_BACK, STATUS_TELEMETRY_OK
+from ground.peer_packet import STATUS_ARMED, STATUS_ENGAGED, STATUS_HANDED_BACK, STATUS_TELEMETRY_OK
 
 PRE_S = 1.5  # configs/offboard.toml's pre_offboard_stream_s
 RETRY_S = 1.0

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from ground.config import Gains, check_stability_condition, load_gains
 from mavlink_bridge.params import (
     FORM_L,
     MAV_PARAM_TYPE_REAL32,
@@ -15,7 +16,6 @@ from mavlink_bridge.params import (
     ParamTable,
     markdown_table,
 )
-from ycable.config import Gains, check_stability_condition, load_gains
 
 # Table 3 of the paper: channel -> (k_p, k_d, alpha, beta, T*); epsilon = 1, l1 = l2 = 100
 TABLE_3 = {

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from flightstack.peer import PeerPacket
-from flightstack.peer_codec import MAGIC, PACKET_SIZE, REASONS, VERSION, PacketError, decode, encode
+from ground.peer_packet import PeerPacket
+from zenoh_link.codec import MAGIC, PACKET_SIZE, REASONS, VERSION, PacketError, decode, encode
 
 FIELDS = ("xi", "xi_dot", "u_t", "formation_size")
 SIZES = (4, 4, 4, 3)

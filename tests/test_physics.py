@@ -14,9 +14,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from ground.config import VehicleParams, load_vehicle
 from sim_plant import dynamics as dyn
 from sim_plant.plant import Plant, param_vector
-from ycable.config import VehicleParams, load_vehicle
 
 VP = load_vehicle()
 MQ = VP.mass_kg

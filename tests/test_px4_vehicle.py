@@ -21,6 +21,8 @@ import pytest
 from processes import VehicleProcess, vehicle_mode_plant
 from pymavlink.dialects.v20 import common as mavlink
 
+from ground.config import load_gains, load_vehicle
+from ground.scenario import load_scenario
 from sim_plant.plant import Plant
 from sim_plant.px4_vehicle import (
     CAPABILITIES,
@@ -36,8 +38,6 @@ from sim_plant.px4_vehicle import (
     Px4Vehicle,
     quat_from_euler,
 )
-from ycable.config import load_gains, load_vehicle
-from ycable.scenario import load_scenario
 
 CLIENT_SYSID, CLIENT_COMPID = 245, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # MAVSDK-like
 POS1, POS2 = (0.0, 0.0, -1.0), (0.0, -1.0, -1.0)

@@ -9,9 +9,10 @@ from functools import cache
 import numpy as np
 import pytest
 
-from ycable.config import load_gains, load_vehicle
-from ycable.scenario import load_scenario
-from ycable.sim import RunResult, Simulation
+from ground.config import load_gains, load_vehicle
+from ground.scenario import load_scenario
+from ycable.harness.sim import Simulation
+from ycable.outputs.result import RunResult
 
 EPSILONS = (0.5, 1.0, 2.0, 5.0)
 TURN_CENTRE_NED = (0.0, 10.0)  # scenario 2: (0, 5) + R y_L1 at delta = 0

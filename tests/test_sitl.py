@@ -18,12 +18,13 @@ import zenoh
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from flightstack.peer import PeerPacket
-from flightstack.peer_codec import PACKET_SIZE, encode
-from ycable.config import load_gains, load_vehicle
-from ycable.scenario import load_scenario
-from ycable.sim import RunResult, Simulation
-from ycable.sitl import SitlError, SitlRun, free_ports, run_sitl
+from ground.config import load_gains, load_vehicle
+from ground.peer_packet import PeerPacket
+from ground.scenario import load_scenario
+from ycable.harness.sim import Simulation
+from ycable.launcher.sitl import SitlError, SitlRun, free_ports, run_sitl
+from ycable.outputs.result import RunResult
+from zenoh_link.codec import PACKET_SIZE, encode
 
 DURATION_S = 10.0
 POSITION_COLUMNS = [f"q{i}_{a}_m" for i in (1, 2) for a in "xyz"]
@@ -71,7 +72,7 @@ def test_sitl_matches_the_in_process_run_within_a_millimetre(sitl_dir: str) -> N
 def test_a_scheduled_release_happens_at_the_same_step_as_in_process(tmp_path: Path) -> None:
     """`[events] release_s`: the SITL plant opens the hook at the step the in-process harness does, and
     the runs stay the same (positions within 1 mm, the tension gone from the same sample on)."""
-    from ycable.config import CONFIG_DIR
+    from ground.config_file import CONFIG_DIR
 
     release_s, duration_s = 3.0, 5.0
     path = tmp_path / "scenario4_release.toml"
@@ -255,7 +256,7 @@ def test_realtime_mode_paces_the_run_and_vehicle_1_follows_an_offboard_stream(tm
 def test_plot_draws_the_figures_from_the_ground_station_tlogs(sitl_dir: str) -> None:
     """`ycable plot RUN_DIR --from-tlog`: the GCS links' tlogs alone rebuild L, alpha and the UDE estimates."""
     from ycable.cli import main
-    from ycable.tlog_result import find_tlogs, result_from_tlogs
+    from ycable.outputs.tlog_result import find_tlogs, result_from_tlogs
 
     out = Path(sitl_dir) / "clean"
     ref = clean_sitl(sitl_dir)
@@ -277,7 +278,7 @@ def test_ctrl_c_stops_all_three_processes(tmp_path: Path) -> None:
     import sys
 
     out = tmp_path / "run"
-    argv = [sys.executable, "-m", "ycable.cli", "sitl", "scenario4", "--duration", "600", "--free-ports"]
+    argv = [sys.executable, "-m", "ycable", "sitl", "scenario4", "--duration", "600", "--free-ports"]
     proc = subprocess.Popen([*argv, "--out", str(out), "--no-plots"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     log = out / "flightstack0.stderr.log"
     deadline = time.monotonic() + 60

@@ -13,9 +13,9 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from ground.config import load_gains
 from mavlink_bridge.params import ParamTable
-from ycable.config import load_gains
-from ycable.sitl import SitlRun, run_sitl
+from ycable.launcher.sitl import SitlRun, run_sitl
 
 WAIT_S = 20.0
 RCVBUF_BYTES = 8 * 1024 * 1024

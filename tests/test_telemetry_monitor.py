@@ -17,7 +17,7 @@ from flightstack.telemetry_monitor import (
 )
 from flightstack.telemetry_monitor import TelemetryMonitor as Monitor
 from flightstack.vehicle import Measurements
-from ycable.kinematics import quat_from_euler
+from ground.kinematics import quat_from_euler
 
 HZ = 100.0
 STALE_S = 0.3

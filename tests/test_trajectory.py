@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from flightstack.trajectory import CH_L, CH_X, CH_Y, CH_YAW, CH_Z, ReferenceSpec, Segment, Trajectory
-from ycable.scenario import load_scenario
+from flightstack.trajectory import Trajectory
+from ground.reference import CH_L, CH_X, CH_Y, CH_YAW, CH_Z, ReferenceSpec, Segment
+from ground.scenario import load_scenario
 
 
 def _spec(

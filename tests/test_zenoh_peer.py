@@ -22,9 +22,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from flightstack.peer import PeerPacket
-from flightstack.peer_codec import PACKET_SIZE, VERSION, PacketError, decode, encode
-from ycable.zenoh_peer import ZenohConfig, ZenohPeerLink, key_alive, key_state, peer_endpoints
+from ground.peer_packet import PeerPacket
+from zenoh_link.codec import PACKET_SIZE, VERSION, PacketError, decode, encode
+from zenoh_link.peer_link import ZenohConfig, ZenohPeerLink, key_alive, key_state, peer_endpoints
 
 
 def free_port() -> int:
@@ -228,8 +228,8 @@ def test_garbage_from_a_third_session_is_rejected_and_counted() -> None:
 def _start_vehicle_2(cfg: ZenohConfig) -> subprocess.Popen[str]:
     script = (
         "import json, sys, time\n"
-        "from ycable.zenoh_peer import ZenohConfig, ZenohPeerLink\n"
-        "from flightstack.peer import PeerPacket\n"
+        "from zenoh_link.peer_link import ZenohConfig, ZenohPeerLink\n"
+        "from ground.peer_packet import PeerPacket\n"
         "link = ZenohPeerLink(2, ZenohConfig(**json.loads(sys.argv[1])))\n"
         "assert link.wait_for_peer(10.0)\n"
         "link.publish(PeerPacket(vehicle_id=2, seq=-1))\n"
@@ -365,8 +365,8 @@ def test_client_mode_through_a_router() -> None:
 
 def test_lockstep_links_block_and_realtime_links_drop() -> None:
     """SITL's lockstep stacks must not lose a sample; ``ycable offboard`` must never block its loop on one."""
-    from ycable.runconfig import load_run_configs
-    from ycable.sitl_flightstack import zenoh_config
+    from ground.runconfig import load_run_configs
+    from zenoh_link.peer_link import zenoh_config
 
     cfgs = load_run_configs("scenario1")
     for vid in (1, 2):

@@ -16,12 +16,14 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, TextIO
 
-from ycable import output
-from ycable.argtypes import positive_float
-from ycable.config import CONFIG_DIR, ROTOR_MODELS, Gains, VehicleParams, load_gains, load_vehicle
-from ycable.inspector import register_inspect
-from ycable.scenario import Scenario, load_scenario
-from ycable.sim import RunResult, Simulation
+from ground.config import ROTOR_MODELS, Gains, VehicleParams, load_gains, load_vehicle
+from ground.config_file import CONFIG_DIR
+from ground.scenario import Scenario, load_scenario
+from ycable.harness.sim import Simulation
+from ycable.outputs import run_folder as output
+from ycable.outputs.result import RunResult
+from ycable.tools.argtypes import positive_float
+from ycable.tools.inspector import register_inspect
 
 EXIT_OK = 0
 EXIT_RUNTIME_ERROR = 1  # the run itself or writing its outputs failed
@@ -345,7 +347,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     write_sweep_csv(out_dir / SWEEP_CSV, rows)
     figure = None
     if not args.no_plots:
-        from ycable import plots  # matplotlib is slow to import: only when drawing
+        from ycable.outputs import plots  # matplotlib is slow to import: only when drawing
 
         figure = plots.fig_sweep(results, out_dir / plots.FIG_SWEEP)
     report = {
@@ -385,8 +387,8 @@ def register_sweep(sub: Any) -> None:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     """Draw the paper-style figures of a run folder (its timeseries.csv) or of telemetry logs (.tlog)."""
-    from ycable import plots  # matplotlib is slow to import: only when drawing
-    from ycable.tlog_result import find_tlogs, result_from_tlogs
+    from ycable.outputs import plots  # matplotlib is slow to import: only when drawing
+    from ycable.outputs.tlog_result import find_tlogs, result_from_tlogs
 
     src = Path(args.source)
     with user_input():
@@ -420,7 +422,7 @@ def register_plot(sub: Any) -> None:
 
 def cmd_sitl(args: argparse.Namespace) -> int:
     """Run a scenario as three processes (plant, two flight stacks) over MAVLink and Zenoh."""
-    from ycable.sitl import SitlError, run_sitl
+    from ycable.launcher.sitl import SitlError, run_sitl
 
     with user_input():
         setup = load_setup(args)
@@ -460,8 +462,8 @@ def _report_sitl(result: RunResult, out_dir: Path, args: argparse.Namespace, set
 
 
 def _sitl_offboard(args: argparse.Namespace, setup: Setup) -> int:
-    from ycable.sitl import SitlError
-    from ycable.sitl_offboard import run_sitl_offboard
+    from ycable.launcher.sitl import SitlError
+    from ycable.launcher.sitl_offboard import run_sitl_offboard
 
     out_dir = prepare_out_dir(args.out, f"{setup.scenario.name}-offboard")
     _eprint(f"sitl {setup.scenario.name} --offboard: plant in vehicle mode + 2 x ycable offboard, run folder {out_dir}")
@@ -505,23 +507,23 @@ def register_sitl(sub: Any) -> None:
 
 
 def register_plant(sub: Any) -> None:
-    import sim_plant.__main__ as plant_main
+    import ycable.harness.plant_main as plant_main
 
-    p = sub.add_parser("plant", help="the SITL plant process (as python -m sim_plant)")
+    p = sub.add_parser("plant", help="the SITL plant process (started by ycable sitl)")
     plant_main.build_parser(p)
     p.set_defaults(func=plant_main.run)
 
 
 def register_flightstack(sub: Any) -> None:
-    import flightstack.__main__ as fs_main
+    import ycable.harness.flightstack_main as fs_main
 
-    p = sub.add_parser("flightstack", help="one SITL flight-stack process (as python -m flightstack)")
+    p = sub.add_parser("flightstack", help="one SITL flight-stack process (started by ycable sitl)")
     fs_main.build_parser(p)
     p.set_defaults(func=fs_main.run)
 
 
 def register_offboard(sub: Any) -> None:
-    import ycable.offboard_main as ob_main
+    import ycable.offboard.main as ob_main
 
     p = sub.add_parser("offboard", help="fly the cooperative position loop on PX4/ArduPilot vehicles over MAVLink")
     ob_main.build_parser(p)
@@ -571,6 +573,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         _eprint("interrupted")
         return EXIT_INTERRUPTED
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,0 +1,124 @@
+"""Typed settings of ``ycable offboard`` from ``configs/offboard.toml``, validated on load."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from ground.config import XI_CHANNELS, Gains, VehicleParams
+from ground.config_file import CONFIG_DIR, ConfigError, Table, read_toml
+
+AUTOPILOTS = ("px4", "ardupilot")
+THRUST_MEANINGS = ("climb_rate", "thrust")
+MIN_SETPOINT_HZ = 50.0  # the issue's floor; PX4 itself needs > 2 Hz
+TELEMETRY_STREAMS = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION")
+
+
+@dataclass(frozen=True)
+class OffboardConfig:
+    setpoint_hz: float = 50.0
+    component_id: int = 191
+    heartbeat_wait_s: float = 30.0
+    ude_min_ticks: float = 4.0
+    stream_rates_hz: tuple[tuple[str, float], ...] = (("LOCAL_POSITION_NED", 50.0), ("ATTITUDE_QUATERNION", 50.0))
+    min_rate_fraction: float = 0.6
+    rate_window_s: float = 1.0
+    stale_timeout_s: float = 0.3
+    max_position_jump_m: float = 1.0
+    max_bad_samples: int = 5
+    peer_timeout_s: float = 0.5
+    gcs_timeout_s: float = 5.0
+    pre_offboard_stream_s: float = 1.5
+    mode_retry_s: float = 1.0
+    mode_attempts: int = 5
+    tilt_max_rad: float = math.radians(35.0)
+    thrust_min: float = 0.12
+    thrust_max: float = 0.9
+    vel_xy_max_m_s: float = 3.0
+    vel_z_max_up_m_s: float = 2.0
+    vel_z_max_dn_m_s: float = 1.5
+    hover_thrust: float | None = None  # None: from the vehicle model (m_q g / max thrust)
+    ardupilot_thrust_meaning: str = "climb_rate"
+    climb_rate_up_m_s: float = 2.5
+    climb_rate_down_m_s: float = 1.5
+    ardupilot_hold_mode: int = 5
+
+    def position_gains(self, gains: Gains) -> Gains:
+        """gains.toml's gains for a position loop at ``setpoint_hz``: the loop rates replaced, and each
+        xi channel's UDE time constant raised to ``ude_min_ticks`` setpoint periods where it is shorter."""
+        t_min = self.ude_min_ticks / self.setpoint_hz
+        channels = dict(gains.channels)
+        for name in XI_CHANNELS:
+            ch = channels[name]
+            if gains.epsilon * ch.t_star_s < t_min:
+                channels[name] = replace(ch, t_star_s=t_min / gains.epsilon)
+        return replace(gains, channels=channels, position_hz=self.setpoint_hz, attitude_hz=self.setpoint_hz)
+
+    def hover_thrust_for(self, vehicle: VehicleParams) -> float:
+        """The normalized thrust that holds ``m_q g``: configured, or exact for the simulated vehicle."""
+        if self.hover_thrust is not None:
+            return self.hover_thrust
+        return vehicle.mass_kg * vehicle.gravity_m_s2 / vehicle.max_thrust_n
+
+
+def _integer(t: Table, name: str, lo: int, hi: int) -> int:
+    v = t.number(name, ge=lo, le=hi)
+    if v != int(v):
+        raise t.error(name, f"must be an integer, got {v:g}")
+    return int(v)
+
+
+def load_offboard(path: str | Path | None = None) -> OffboardConfig:
+    path = Path(path) if path else CONFIG_DIR / "offboard.toml"
+    root = Table(read_toml(path), path)
+    link, tel, peer, gcs = root.table("link"), root.table("telemetry"), root.table("peer"), root.table("gcs")
+    loop = root.table("position_loop")
+    mode, lim, thr, ap = root.table("mode"), root.table("limits"), root.table("thrust"), root.table("ardupilot")
+    rates = tuple((name, tel.number(name, gt=0, le=1000)) for name in TELEMETRY_STREAMS)
+    hover_raw = thr._get("hover_thrust", "model")
+    if hover_raw == "model":
+        hover: float | None = None
+    elif isinstance(hover_raw, (str, bool)):
+        raise thr.error("hover_thrust", f'must be a number in (0, 1) or "model", got {hover_raw!r}')
+    else:
+        hover = thr.number("hover_thrust", gt=0, lt=1)
+    comp = _integer(link, "component_id", 1, 255)
+    hold = _integer(ap, "hold_mode", 0, 255)
+    attempts = _integer(mode, "mode_attempts", 1, 100)
+    bad = _integer(tel, "max_bad_samples", 1, 1000)
+    cfg = OffboardConfig(
+        setpoint_hz=link.number("setpoint_hz", ge=MIN_SETPOINT_HZ, le=1000),
+        component_id=int(comp),
+        heartbeat_wait_s=link.number("heartbeat_wait_s", gt=0),
+        ude_min_ticks=loop.number("ude_min_ticks", ge=1, le=100),
+        stream_rates_hz=rates,
+        min_rate_fraction=tel.number("min_rate_fraction", gt=0, le=1),
+        rate_window_s=tel.number("rate_window_s", gt=0, le=10),
+        stale_timeout_s=tel.number("stale_timeout_s", gt=0, le=10),
+        max_position_jump_m=tel.number("max_position_jump_m", gt=0),
+        max_bad_samples=int(bad),
+        peer_timeout_s=peer.number("timeout_s", gt=0, le=10),
+        gcs_timeout_s=gcs.number("timeout_s", gt=0),
+        pre_offboard_stream_s=mode.number("pre_offboard_stream_s", gt=1.0, le=10),
+        mode_retry_s=mode.number("mode_retry_s", gt=0),
+        mode_attempts=int(attempts),
+        tilt_max_rad=math.radians(lim.number("MPC_TILTMAX_AIR", gt=0, le=89)),
+        thrust_min=lim.number("MPC_THR_MIN", ge=0, lt=1),
+        thrust_max=lim.number("MPC_THR_MAX", gt=0, le=1),
+        vel_xy_max_m_s=lim.number("MPC_XY_VEL_MAX", gt=0),
+        vel_z_max_up_m_s=lim.number("MPC_Z_VEL_MAX_UP", gt=0),
+        vel_z_max_dn_m_s=lim.number("MPC_Z_VEL_MAX_DN", gt=0),
+        hover_thrust=hover,
+        ardupilot_thrust_meaning=ap.string("thrust_meaning", choices=THRUST_MEANINGS),
+        climb_rate_up_m_s=ap.number("climb_rate_up_m_s", gt=0),
+        climb_rate_down_m_s=ap.number("climb_rate_down_m_s", gt=0),
+        ardupilot_hold_mode=int(hold),
+    )
+    for t in (root, link, loop, tel, peer, gcs, mode, lim, thr, ap):
+        t.done()
+    if cfg.thrust_min >= cfg.thrust_max:
+        raise ConfigError(path, "limits.MPC_THR_MIN", f"must be below MPC_THR_MAX ({cfg.thrust_max:g})")
+    if cfg.hover_thrust is not None and not cfg.thrust_min < cfg.hover_thrust < cfg.thrust_max:
+        raise ConfigError(path, "thrust.hover_thrust", "must lie between MPC_THR_MIN and MPC_THR_MAX")
+    return cfg

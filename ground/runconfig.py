@@ -1,0 +1,62 @@
+"""Everything one run needs, loaded together: scenario, vehicle, gains, SITL settings."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from ground.config import Gains, VehicleParams, load_gains, load_vehicle
+from ground.config_file import CONFIG_DIR
+from ground.scenario import Scenario, load_scenario
+from ground.sitl_config import SitlConfig, load_sitl
+
+
+@dataclass(frozen=True)
+class RunConfigs:
+    scenario: Scenario
+    vehicle: VehicleParams
+    gains: Gains
+    sitl: SitlConfig
+
+
+def load_run_configs(
+    scenario: str,
+    config_dir: Path | None = None,
+    duration_s: float | None = None,
+    epsilon: float | None = None,
+) -> RunConfigs:
+    """Load the four config files (from ``config_dir`` or the repo's configs/) with CLI overrides."""
+    base = Path(config_dir) if config_dir else CONFIG_DIR
+    name = scenario
+    candidate = base / "scenarios" / f"{scenario}.toml"
+    if config_dir and candidate.is_file():
+        name = str(candidate)
+    sc = load_scenario(name)
+    if duration_s is not None:
+        sc = sc.with_duration(duration_s)
+    gains = load_gains(base / "gains.toml")
+    if epsilon is not None:
+        gains = gains.with_epsilon(epsilon)
+    sitl_path = base / "sitl.toml"
+    sitl = load_sitl(sitl_path if sitl_path.is_file() else None)
+    return RunConfigs(sc, load_vehicle(base / "vehicle.toml"), gains, sitl)
+
+
+PORTS_HELP = (
+    "all ports of the run, comma-separated: HIL0,HIL1,ZENOH1,ZENOH2,GCS,API_REMOTE0,API_REMOTE1,API_LOCAL0,"
+    "API_LOCAL1 (default: configs/sitl.toml)"
+)
+
+
+def parse_ports(text: str, count: int) -> list[int]:
+    """'4560,4561,...' -> [4560, 4561, ...], exactly ``count`` valid ports, with a clear error."""
+    try:
+        ports = [int(p) for p in text.split(",")]
+    except ValueError:
+        raise ValueError(f"--ports: expected {count} comma-separated integers, got {text!r}") from None
+    if len(ports) != count:
+        raise ValueError(f"--ports: expected {count} ports, got {len(ports)}")
+    for p in ports:
+        if not 1 <= p <= 65535:
+            raise ValueError(f"--ports: port out of range: {p}")
+    return ports

@@ -1,0 +1,124 @@
+"""The in-process harness: one plant, two flight stacks and an in-process peer bus in one loop.
+
+Per attitude tick: measurements out of the plant -> each flight stack -> motor commands into the
+plant -> the plant sub-steps to the next tick. The SITL harness drives the same classes over
+MAVLink and Zenoh; nothing here is law or physics.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from flightstack.peer import InProcessPeerBus
+from flightstack.trajectory import Trajectory
+from flightstack.vehicle import FlightStack, Measurements
+from ground.config import Gains, VehicleParams
+from ground.log_rows import PLANT_ROW, STACK_ROW
+from ground.scenario import Scenario
+from sim_plant.plant import Plant, PlantFault
+from ycable.outputs.result import RunInfo, RunResult, build_result
+
+
+def _ticks_ratio(fast: float, slow: float, what: str) -> int:
+    r = fast / slow
+    if abs(r - round(r)) > 1e-9 or round(r) < 1:
+        raise ValueError(f"{what}: {fast:g} Hz is not a multiple of {slow:g} Hz")
+    return int(round(r))
+
+
+class Simulation:
+    """Scenario + vehicle + gains -> a deterministic in-process run."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        vehicle: VehicleParams,
+        gains: Gains,
+        ude_enabled: bool = True,
+        rate_scale: float = 1.0,
+    ) -> None:
+        if scenario.reference.formation_size_m >= 2 * vehicle.upper_cable_m:
+            raise ValueError("formation size must be below twice the upper cable length")
+        self.scenario = scenario
+        self.vehicle = vehicle
+        if rate_scale != 1.0:  # the discretisation check: every rate times rate_scale
+            gains = Gains(
+                **{
+                    **gains.__dict__,
+                    "attitude_hz": gains.attitude_hz * rate_scale,
+                    "position_hz": gains.position_hz * rate_scale,
+                }
+            )
+        self.gains = gains
+        plant_hz = scenario.plant_rate_hz * rate_scale
+        self.substeps = _ticks_ratio(plant_hz, gains.attitude_hz, "plant rate vs attitude rate")
+        self.log_every = _ticks_ratio(gains.attitude_hz, scenario.log_rate_hz, "attitude rate vs log rate")
+        self.plant = Plant(vehicle, scenario.pos1_ned_m, scenario.pos2_ned_m, plant_hz)
+        self.bus = InProcessPeerBus()
+        self.trajectory = Trajectory(scenario.reference)
+        self.stacks = [
+            FlightStack(1, vehicle, gains, self.bus.link(1), self.trajectory, ude_enabled),
+            FlightStack(2, vehicle, gains, self.bus.link(2), None, ude_enabled),
+        ]
+        self.meas = [Measurements(), Measurements()]
+
+    def measure(self, i: int) -> Measurements:
+        """Perfect state measurement of vehicle i (index 0/1), like a mocap/odometry feed."""
+        m = self.meas[i]
+        m.t_s = self.plant.t_s
+        self.plant.read_vehicle(i, m.pos_ned_m, m.vel_ned_m_s, m.euler_rad, m.omega_b_rad_s)
+        return m
+
+    def run(self, progress: Callable[[float], None] | None = None) -> RunResult:
+        sc = self.scenario
+        n_ticks = int(round(sc.duration_s * self.gains.attitude_hz))
+        n_log = n_ticks // self.log_every + 1
+        plant_rows = np.full((n_log, PLANT_ROW), np.nan)
+        stack_rows = [np.full((n_log, STACK_ROW), np.nan) for _ in self.stacks]
+        for i, fs in enumerate(self.stacks):
+            fs.reset(self.measure(i))
+        row = 0
+        fault: str | None = None
+        release_tick = None if sc.release_s is None else int(round(sc.release_s * self.gains.attitude_hz))
+        wall0 = time.perf_counter()
+        progress_every = max(1, n_ticks // 100)
+        for tick in range(n_ticks + 1):
+            for i, fs in enumerate(self.stacks):
+                motors = fs.step(self.measure(i))
+                self.plant.set_motor_commands(i, motors)
+            if tick % self.log_every == 0 and row < n_log:
+                self.plant.log_row(plant_rows[row])
+                for fs, rows in zip(self.stacks, stack_rows, strict=True):
+                    fs.log_row(rows[row])
+                row += 1
+            if tick == n_ticks:
+                break
+            if release_tick is not None and tick == release_tick:
+                self.plant.release_payload()
+            try:
+                self.plant.step(self.substeps)
+            except PlantFault as exc:
+                fault = str(exc)
+                break
+            if progress is not None and tick % progress_every == 0:
+                progress(tick / n_ticks)
+        wall = time.perf_counter() - wall0
+        p = self.plant
+        info = RunInfo(
+            scenario=sc,
+            vehicle=self.vehicle,
+            gains=self.gains,
+            ude_enabled=self.stacks[0].ude_enabled,
+            plant_hz=1.0 / p.dt_s,
+            tension_min_n=p.min_tension_n,
+            slack_events=p.slack_events,
+            slack_time_s=p.slack_time_s,
+            peer_packets_missing=sum(fs.peer_missing for fs in self.stacks),
+            nan_rejects=sum(fs.nan_rejects for fs in self.stacks),
+            wall_s=wall,
+            extra={"plant_fault": fault},
+        )
+        return build_result(plant_rows[:row], [r[:row] for r in stack_rows], info)
