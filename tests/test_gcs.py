@@ -18,17 +18,13 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from flightstack.telemetry_view import StackTelemetry
 from ground.config import load_gains, load_vehicle
 from ground.scenario import load_scenario
-from mavlink_bridge.gcs import (
-    DISARM_FORCE_MAGIC,
-    MSG_PROTOCOL_VERSION,
-    NAMED_VALUE_LEN,
-    NAMED_VALUES,
-    STATUSTEXT_LEN,
-    GcsLink,
-)
+from mavlink_bridge.gcs import DISARM_FORCE_MAGIC, NAMED_VALUES, GcsLink
 from mavlink_bridge.params import ParamTable
+from mavlink_bridge.protocol_version import MSG_PROTOCOL_VERSION
+from mavlink_bridge.server.component import STATUSTEXT_LEN
 from ycable.harness.sim import Simulation
 
 SYSID = 1
@@ -112,11 +108,12 @@ class Rig:
         self.sim = new_sim()
         self.fs = self.sim.stacks[0]
         self.params = ParamTable(self.fs.gains, self.fs.vehicle_id)
+        self.params.bind_form_l(lambda: float(self.fs.formation_size[0]))  # vehicle 1's L_d, read-only
         p = self.sim.plant
         link_kw.setdefault(
             "truth", lambda: {"L": p.formation_size_m, "alpha": p.alpha, "beta": p.beta, "tension": p.tension_n}
         )
-        self.link = GcsLink(self.fs, self.params, SYSID, gcs_addr=gcs_addr, **link_kw)  # type: ignore[arg-type]
+        self.link = GcsLink(StackTelemetry(self.fs), self.params, SYSID, gcs_addr=gcs_addr, **link_kw)  # type: ignore[arg-type]
         self.clients: list[Client] = []
         self.pollers: list[Callable[[], None]] = []
         self.motors = np.zeros((2, 4))
@@ -511,7 +508,7 @@ def test_named_value_floats_arrive_finite_with_documented_names(rig: Rig) -> Non
     nv = c.of("NAMED_VALUE_FLOAT")
     names = {m.name for m in nv}
     assert names == set(NAMED_VALUES)
-    assert all(len(n) <= NAMED_VALUE_LEN for n in names)
+    assert all(len(n) <= 10 for n in names)
     assert all(math.isfinite(m.value) for m in nv)
     per_name = len(nv) / len(NAMED_VALUES) / 2.0
     assert per_name == pytest.approx(10.0, abs=1.0)

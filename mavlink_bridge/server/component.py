@@ -224,8 +224,10 @@ class ServerComponent:
     def heartbeat(self) -> mavlink.MAVLink_heartbeat_message:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
         status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
-        return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, self.autopilot, base,
-                                                 int(self.custom_mode) & UINT32_MAX, status, MAVLINK_VERSION_FIELD)  # fmt: skip
+        mode = int(self.custom_mode) & UINT32_MAX
+        return mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR, self.autopilot, base, mode, status, MAVLINK_VERSION_FIELD
+        )
 
     def autopilot_version(self) -> mavlink.MAVLink_autopilot_version_message:
         zero = [0] * HASH_LEN

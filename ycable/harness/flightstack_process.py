@@ -19,6 +19,7 @@ import numpy as np
 
 from flightstack import laws
 from flightstack.commander import Commander
+from flightstack.telemetry_view import StackTelemetry
 from flightstack.trajectory import Trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from ground.log_rows import STACK_ROW
@@ -92,12 +93,13 @@ class FlightStackProcess:
         sysid = s.system_ids[instance]
         hooks = {"truth": self._truth, "on_command": self._on_command, "on_release": self._release}
         vid = self.vehicle_id
-        self.gcs = GcsLink(self.fs, self.params, sysid, s.component_id, gcs_addr=(s.hil_host, s.gcs_port),
+        view = StackTelemetry(self.fs)
+        self.gcs = GcsLink(view, self.params, sysid, s.component_id, gcs_addr=(s.hil_host, s.gcs_port),
                            bind=(s.hil_host, 0), in_air=lambda: True, rates_hz=dict(s.gcs_streams_hz),
                            tlog=TlogWriter(out_dir / f"vehicle{vid}_gcs.tlog"), tlog_epoch_us=TLOG_EPOCH_US,
                            **hooks)  # fmt: skip
         api_remote = (s.hil_host, s.api_remote_ports[instance])
-        self.api = GcsLink(self.fs, self.params, sysid, s.component_id, gcs_addr=api_remote,
+        self.api = GcsLink(view, self.params, sysid, s.component_id, gcs_addr=api_remote,
                            bind=(s.hil_host, s.api_local_ports[instance]), in_air=lambda: True,
                            rates_hz=dict(s.api_streams_hz), tlog=TlogWriter(out_dir / f"vehicle{vid}_api.tlog"),
                            tlog_epoch_us=TLOG_EPOCH_US, **hooks)  # fmt: skip

@@ -38,6 +38,7 @@ from flightstack.attitude_setpoint import (
 from flightstack.mission_clock import MissionClock
 from flightstack.offboard_supervisor import CMD_ARM, CMD_HOLD, CMD_OFFBOARD, Inputs, OffboardSupervisor, Phase
 from flightstack.telemetry_monitor import TelemetryMonitor
+from flightstack.telemetry_view import StackTelemetry
 from flightstack.trajectory import Trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from ground.config import XI_CHANNELS
@@ -132,9 +133,11 @@ class VehicleController:
                 host, port = parse_udpout(opts.gcs_url)
                 self.params = ParamTable(gains, self.vehicle_id)
                 self._offboard_params()
-                self.gcs = GcsLink(self.fs, self.params, cfgs.sitl.system_ids[opts.instance], ocfg.component_id,
-                                   gcs_addr=(host, port), bind=("0.0.0.0", 0), on_command=self._on_gcs_command,
-                                   on_release=self._release_payload,
+                if self.vehicle_id == 1:  # vehicle 1's L_d, read-only: it comes from the mission
+                    self.params.bind_form_l(lambda: float(self.fs.formation_size[0]))
+                self.gcs = GcsLink(StackTelemetry(self.fs), self.params, cfgs.sitl.system_ids[opts.instance],
+                                   ocfg.component_id, gcs_addr=(host, port), bind=("0.0.0.0", 0),
+                                   on_command=self._on_gcs_command, on_release=self._release_payload,
                                    in_air=lambda: True, armed=False, rates_hz=dict(cfgs.sitl.gcs_streams_hz),
                                    tlog=TlogWriter(out_dir / f"offboard{self.vehicle_id}_gcs.tlog"),
                                    tlog_epoch_us=EPOCH_US)  # fmt: skip
