@@ -18,16 +18,17 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
-PX4_MAIN_MODE_POSCTL = 3
-PX4_MAIN_MODE_AUTO = 4
-PX4_MAIN_MODE_OFFBOARD = 6
-PX4_AUTO_SUB_MODE_LOITER = 3
-PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
-PX4_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND"}
-ARDUPILOT_GUIDED_NOGPS = 20
+from mavlink_bridge.modes import (
+    COPTER_GUIDED_NOGPS,
+    PX4_AUTO_SUB_MODE_LOITER,
+    PX4_MAIN_MODE_AUTO,
+    PX4_MAIN_MODE_OFFBOARD,
+    copter_mode_name,
+    px4_main_sub,
+    px4_mode_name,
+)
+
 GRIPPER_INSTANCE = 1.0  # MAV_CMD_DO_GRIPPER param1: the one gripper (PX4 and ArduPilot have one output)
-ARDUPILOT_MODES = {0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL", 9: "LAND",
-                   16: "POSHOLD", 17: "BRAKE", 20: "GUIDED_NOGPS"}  # fmt: skip
 AUTOPILOT_IDS = {"px4": mavlink.MAV_AUTOPILOT_PX4, "ardupilot": mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA}
 
 TYPE_MASK_ATTITUDE_THRUST = 1 | 2 | 4  # ignore roll, pitch and yaw rate: follow q and thrust
@@ -50,7 +51,7 @@ class Dialect:
         """DO_SET_MODE param1..3 for the mode that follows our setpoints."""
         if self.name == "px4":
             return CUSTOM_MODE_ENABLED, float(PX4_MAIN_MODE_OFFBOARD), 0.0
-        return CUSTOM_MODE_ENABLED, float(ARDUPILOT_GUIDED_NOGPS), 0.0
+        return CUSTOM_MODE_ENABLED, float(COPTER_GUIDED_NOGPS), 0.0
 
     def hold_params(self) -> tuple[float, float, float]:
         """DO_SET_MODE param1..3 of the autopilot's own position hold."""
@@ -60,15 +61,11 @@ class Dialect:
 
     def is_offboard(self, custom_mode: int) -> bool:
         if self.name == "px4":
-            return (custom_mode >> 16) & 0xFF == PX4_MAIN_MODE_OFFBOARD
-        return custom_mode == ARDUPILOT_GUIDED_NOGPS
+            return px4_main_sub(custom_mode)[0] == PX4_MAIN_MODE_OFFBOARD
+        return custom_mode == COPTER_GUIDED_NOGPS
 
     def mode_name(self, custom_mode: int) -> str:
-        if self.name == "px4":
-            main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-            name = PX4_MAIN_MODES.get(main, f"main {main}")
-            return f"{name}.{PX4_AUTO_SUB_MODES.get(sub, sub)}" if main == PX4_MAIN_MODE_AUTO else name
-        return ARDUPILOT_MODES.get(custom_mode, f"mode {custom_mode}")
+        return px4_mode_name(custom_mode) if self.name == "px4" else copter_mode_name(custom_mode)
 
 
 def set_attitude_target(

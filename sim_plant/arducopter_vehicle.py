@@ -26,13 +26,14 @@ import math
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from mavlink_bridge.modes import COPTER_BRAKE, COPTER_GUIDED_NOGPS, COPTER_LOITER
 from sim_plant.px4_vehicle import Px4Vehicle
 
 log = logging.getLogger(__name__)
 
-LOITER = 5
-BRAKE = 17
-GUIDED_NOGPS = 20
+LOITER = COPTER_LOITER
+BRAKE = COPTER_BRAKE
+GUIDED_NOGPS = COPTER_GUIDED_NOGPS
 MODE_NAMES = {LOITER: "LOITER", BRAKE: "BRAKE", GUIDED_NOGPS: "GUIDED_NOGPS"}
 GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST = 8  # bit 3: thrust is thrust, not a climb rate
 GUID_TIMEOUT_S = 3.0
@@ -68,8 +69,8 @@ class ArduCopterVehicle(Px4Vehicle):
 
     def _set_mode(self, custom_mode: int) -> None:
         if custom_mode == GUIDED_NOGPS and self.custom_mode != GUIDED_NOGPS:
-            self.z_target_m = float(self.xi[3])
-            self.sp_euler[:] = (0.0, 0.0, float(self.xi[0]))  # until the first setpoint: level, this yaw
+            self.z_target_m = float(self.ctl.xi[3])
+            self.sp_euler[:] = (0.0, 0.0, float(self.ctl.xi[0]))  # until the first setpoint: level, this yaw
             self.sp_thrust = CLIMB_RATE_HOLD if not self.thrust_is_thrust else self.sp_thrust
             self._sp_last_s = self.now_s
         super()._set_mode(custom_mode)
@@ -108,12 +109,13 @@ class ArduCopterVehicle(Px4Vehicle):
         if self.thrust_is_thrust and not timed_out:
             return super()._offboard_force_n()
         # climb-rate meaning: the vehicle's vertical loop tracks an altitude target moved at the demand
+        ctl = self.ctl
         t = self.sp_thrust - CLIMB_RATE_HOLD
         climb_up = 2.0 * t * (self.climb_up_m_s if t >= 0 else self.climb_down_m_s)
         vz_ref = -climb_up  # NED
-        self.z_target_m += vz_ref * self.dt_s
-        v_target = vz_ref + PSC_POSZ_P * (self.z_target_m - float(self.xi[3]))
-        u_z = PSC_VELZ_P * (v_target - float(self.xi_dot[3])) - float(self.f_hat_xi[3])  # f_hat: the base's UDE
-        cf, ct = max(math.cos(float(self.euler[0])), 0.2), max(math.cos(float(self.euler[1])), 0.2)
-        force = self.mass * (self.g - u_z) / (cf * ct)
-        return min(max(force, self.thrust_min_n), self.thrust_max_n)
+        self.z_target_m += vz_ref * ctl.dt_s
+        v_target = vz_ref + PSC_POSZ_P * (self.z_target_m - float(ctl.xi[3]))
+        u_z = PSC_VELZ_P * (v_target - float(ctl.xi_dot[3])) - float(ctl.f_hat_xi[3])  # f_hat: the base's UDE
+        cf, ct = max(math.cos(float(ctl.euler_rad[0])), 0.2), max(math.cos(float(ctl.euler_rad[1])), 0.2)
+        force = ctl.mass * (ctl.g - u_z) / (cf * ct)
+        return min(max(force, ctl.thrust_min_n), ctl.thrust_max_n)

@@ -7,13 +7,8 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from mavlink_bridge.autopilot import (
-    ARDUPILOT_GUIDED_NOGPS,
-    TYPE_MASK_ATTITUDE_THRUST,
-    Dialect,
-    command_long,
-    set_attitude_target,
-)
+from mavlink_bridge.autopilot import TYPE_MASK_ATTITUDE_THRUST, Dialect, command_long, set_attitude_target
+from mavlink_bridge.modes import COPTER_GUIDED_NOGPS as ARDUPILOT_GUIDED_NOGPS
 
 PX4 = Dialect("px4")
 APM = Dialect("ardupilot")

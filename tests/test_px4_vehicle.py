@@ -22,7 +22,9 @@ from processes import VehicleProcess, vehicle_mode_plant
 from pymavlink.dialects.v20 import common as mavlink
 
 from ground.config import load_gains, load_vehicle
+from ground.kinematics import quat_from_euler
 from ground.scenario import load_scenario
+from mavlink_bridge.server.component import MS_PER_S
 from sim_plant.plant import Plant
 from sim_plant.px4_vehicle import (
     CAPABILITIES,
@@ -30,13 +32,11 @@ from sim_plant.px4_vehicle import (
     CUSTOM_MODE_OFFBOARD,
     CUSTOM_MODE_POSCTL,
     DISARM_FORCE_MAGIC,
-    MS_PER_S,
     PX4_AUTO_SUB_MODE_LOITER,
     PX4_MAIN_MODE_AUTO,
     PX4_MAIN_MODE_OFFBOARD,
     PX4_MAIN_MODE_POSCTL,
     Px4Vehicle,
-    quat_from_euler,
 )
 
 CLIENT_SYSID, CLIENT_COMPID = 245, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # MAVSDK-like
