@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench clean
+.PHONY: run test test-fast lint bench clean
 
 $(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -19,13 +19,21 @@ $(STAMP): pyproject.toml Makefile
 run: $(STAMP)
 	$(VENV)/bin/ycable sitl scenario1
 
+# the whole suite, what CI runs: lint, the layering contract, every test (unit, network, processes)
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports --no-cache
 	$(PY) -m pytest -q
 
+# the unit tier: pure logic in memory, no sockets, no processes (tests/conftest.py enforces it); < 1 min
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not processes and not network"
+
+# style and the layering contract (pyproject.toml [tool.importlinter]): imports point down
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports --no-cache
 
 bench: $(STAMP)
 	$(PY) bench/sim_speed.py

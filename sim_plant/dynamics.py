@@ -421,8 +421,6 @@ def commands_to_speeds(commands: np.ndarray, w_cmd: np.ndarray, i: int, w_max: f
         w_cmd[4 * i + j] = w_max * c
 
 
-
-
 @njit(cache=True)
 def truth_row(y: np.ndarray, diag: np.ndarray, mq: float, out: np.ndarray) -> None:
     """Ground truth for logging: pos1, pos2, euler1, euler2, vel1, vel2 (NED), alpha, beta, T_p,

@@ -23,6 +23,8 @@ from sim_plant.arducopter_vehicle import (
     ArduCopterVehicle,
 )
 
+pytestmark = pytest.mark.network  # simulated vehicles on real UDP sockets
+
 CLIMB_UP, CLIMB_DOWN = 2.5, 1.5
 
 

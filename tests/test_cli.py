@@ -194,6 +194,7 @@ def test_extra_subcommands_plug_in(capsys: pytest.CaptureFixture[str]) -> None:
     assert parser.parse_args(["sim", "scenario4"]).func is cli.cmd_sim
 
 
+@pytest.mark.processes
 def test_console_script_subprocess(tmp_path: Path) -> None:
     """The installed entry point: --json gives parseable stdout; a config error exits 2 without a traceback."""
     ok = subprocess.run(

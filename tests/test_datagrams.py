@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import socket
 
+import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from mavlink_bridge.datagrams import DatagramParser, receive_datagrams
+
+pytestmark = pytest.mark.network  # real UDP sockets
 
 KEYS = ("rx_datagrams", "rx_messages", "bad_data", "unknown_messages", "parse_errors", "leftover", "sock_errors")
 ADDR = ("127.0.0.1", 14550)

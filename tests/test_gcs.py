@@ -27,6 +27,8 @@ from mavlink_bridge.protocol_version import MSG_PROTOCOL_VERSION
 from mavlink_bridge.server.component import STATUSTEXT_LEN
 from ycable.harness.sim import Simulation
 
+pytestmark = pytest.mark.network  # the GCS link on real UDP sockets
+
 SYSID = 1
 GCS_SYSID, GCS_COMPID = 255, mavlink.MAV_COMP_ID_MISSIONPLANNER
 REAL32 = mavlink.MAV_PARAM_TYPE_REAL32

@@ -258,6 +258,7 @@ def senders() -> Iterator[int]:
     thread.join(timeout=2)
 
 
+@pytest.mark.network
 def test_live_udp_shows_both_vehicles(senders: int) -> None:
     out = io.StringIO()
     t0 = time.monotonic()
@@ -276,6 +277,7 @@ def test_live_udp_shows_both_vehicles(senders: int) -> None:
     assert "LOST" not in text and "seq lost 0" in b1 and "0 bad data" in text
 
 
+@pytest.mark.processes
 def test_ctrl_c_stops_a_live_session_cleanly(senders: int) -> None:
     cmd = [sys.executable, "-m", "ycable", "inspect", f"udpin:127.0.0.1:{senders}", "--refresh", "0.2"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -375,6 +377,7 @@ def test_replay_duration_is_log_time_and_blocks_are_printed_per_refresh(tlog: Pa
     assert out.getvalue().endswith(text + "\n")
 
 
+@pytest.mark.processes
 def test_python_m_ycable_inspect_replays_a_tlog(tlog: Path) -> None:
     res = subprocess.run(
         [sys.executable, "-m", "ycable", "inspect", str(tlog), "--once"],

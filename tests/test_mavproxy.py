@@ -26,6 +26,7 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -49,6 +50,8 @@ MAVPROXY_CMDS = "; ".join(
         "repeat add 1 message PARAM_REQUEST_LIST 0 0",
     )
 )
+
+pytestmark = pytest.mark.processes  # SITL and MAVProxy as real processes
 
 
 def start_mavproxy(port: int, work: Path) -> subprocess.Popen[bytes]:

@@ -27,6 +27,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from ground.config import load_vehicle
 from ground.scenario import load_scenario
 
+pytestmark = pytest.mark.processes  # the plant as a real process, MAVSDK on UDP
+
 REPO = Path(__file__).resolve().parents[1]
 COM_OF_LOSS_T_S = 1.0
 HEARTBEAT_PERIOD_S = 1.0  # PX4 streams HEARTBEAT (the flight mode MAVSDK shows) at 1 Hz

@@ -8,11 +8,14 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from processes import stop
 
 from ground.config_file import CONFIG_DIR
 from ground.sitl_config import load_sitl
 from ycable.launcher.sitl import free_ports
+
+pytestmark = pytest.mark.processes  # ycable offboard as a real process
 
 REPO = Path(__file__).resolve().parents[1]
 HOST = "127.0.0.1"

@@ -200,7 +200,7 @@ def test_table_of_the_wrong_type(tmp_path: Path) -> None:
 def test_counts_and_mode_numbers_must_be_integers(tmp_path: Path, key: str, value: str, dotted: str) -> None:
     """Like component_id, a count or a mode number with a fraction is an error, not silently truncated.
 
-    Fails until ycable/offboard_config.py checks these as it does component_id (it int()s them).
+    Fails until ground/offboard_config.py checks these as it does component_id (it int()s them).
     """
     err = load_error(variant(tmp_path, key, value))
     assert err.key == dotted and "integer" in str(err)

@@ -37,7 +37,7 @@ CFGS = load_run_configs("scenario1")
 OCFG = load_offboard()
 VEHICLE = CFGS.vehicle
 HZ = 100.0
-GAINS = replace(load_gains(), attitude_hz=HZ, position_hz=HZ)  # as ycable/offboard.py: one loop per setpoint
+GAINS = replace(load_gains(), attitude_hz=HZ, position_hz=HZ)  # as ycable offboard: one loop per setpoint
 DT = 1.0 / HZ
 KZ = GAINS.channels["z"].kp / GAINS.channels["z"].kd
 HOVER = OCFG.hover_thrust_for(VEHICLE)

@@ -31,6 +31,8 @@ from ground.offboard_config import load_offboard
 from ground.sitl_config import load_sitl
 from ycable.launcher.sitl import free_ports
 
+pytestmark = pytest.mark.processes  # the plant and ycable offboard as real processes
+
 REPO = Path(__file__).resolve().parents[1]
 HOST = "127.0.0.1"
 ENGAGE_TIMEOUT_S = 20.0

@@ -20,6 +20,8 @@ from pymavlink import mavutil
 
 from ground.offboard_config import load_offboard
 
+pytestmark = pytest.mark.processes  # ycable sitl --offboard: real processes
+
 REPO = Path(__file__).resolve().parents[1]
 SPEED = 1.0
 SETTLE_S = 10.0  # scenario 1 hovers for its first 10 s: the UDE converges from zero while the formation holds

@@ -39,6 +39,8 @@ from sim_plant.px4_vehicle import (
     Px4Vehicle,
 )
 
+pytestmark = pytest.mark.network  # simulated vehicles on real UDP sockets
+
 CLIENT_SYSID, CLIENT_COMPID = 245, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # MAVSDK-like
 POS1, POS2 = (0.0, 0.0, -1.0), (0.0, -1.0, -1.0)
 PLANT_HZ = 1000.0
@@ -559,6 +561,7 @@ def _command_ack(clients: list[Client], c: Client, stream: Streamer | None, comm
     return _index(c.received, is_ack, start)
 
 
+@pytest.mark.processes
 def test_process_offboard_proof_of_life_nan_setpoints_and_loss_failsafe(vehicle_process: VehicleProcess) -> None:
     """pymavlink against the real process: OFFBOARD denied < 1 s of stream, accepted after; NaN setpoints
     rejected and counted while a valid stream keeps OFFBOARD; stream stopped -> AUTO.LOITER COM_OF_LOSS_T

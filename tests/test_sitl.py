@@ -26,6 +26,8 @@ from ycable.launcher.sitl import SitlError, SitlRun, free_ports, run_sitl
 from ycable.outputs.result import RunResult
 from zenoh_link.codec import PACKET_SIZE, encode
 
+pytestmark = pytest.mark.processes  # the three SITL processes
+
 DURATION_S = 10.0
 POSITION_COLUMNS = [f"q{i}_{a}_m" for i in (1, 2) for a in "xyz"]
 

@@ -10,12 +10,15 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from ground.config import load_gains
 from mavlink_bridge.params import ParamTable
 from ycable.launcher.sitl import SitlRun, run_sitl
+
+pytestmark = pytest.mark.processes  # the three SITL processes and a ground station
 
 WAIT_S = 20.0
 RCVBUF_BYTES = 8 * 1024 * 1024

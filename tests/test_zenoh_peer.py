@@ -26,6 +26,8 @@ from ground.peer_packet import PeerPacket
 from zenoh_link.codec import PACKET_SIZE, VERSION, PacketError, decode, encode
 from zenoh_link.peer_link import ZenohConfig, ZenohPeerLink, key_alive, key_state, peer_endpoints
 
+pytestmark = pytest.mark.network  # real Zenoh sessions on loopback
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -241,6 +243,7 @@ def _start_vehicle_2(cfg: ZenohConfig) -> subprocess.Popen[str]:
     )
 
 
+@pytest.mark.processes
 def test_killed_peer_process_is_detected_within_100_ms() -> None:
     c1, c2 = configs(receive_timeout_s=5.0)
     lost = threading.Event()

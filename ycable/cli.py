@@ -572,4 +572,3 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         _eprint("interrupted")
         return EXIT_INTERRUPTED
-

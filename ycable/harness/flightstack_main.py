@@ -60,4 +60,3 @@ def run(args: argparse.Namespace) -> int:
     finally:
         proc.close()
     return 0
-

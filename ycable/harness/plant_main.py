@@ -102,4 +102,3 @@ def _run_vehicle_mode(args: argparse.Namespace, cfg: RunConfigs, sitl: SitlConfi
     finally:
         server.close()
     return 4 if stats["plant_fault"] else 0
-

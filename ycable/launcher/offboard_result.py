@@ -2,7 +2,7 @@
 
 The plant logs its rows on the vehicles' boot clock; each controller logs one row per setpoint tick
 stamped with the boot time of the telemetry it used (``offboard<N>_rows.npy``, columns in
-:data:`ycable.offboard.controller.ROW` + ``sim.STACK_ROW``). Each plant row gets the newest controller row at
+:data:`ycable.offboard.recorder.ROW` + ``ground.log_rows.STACK_ROW``). Each plant row gets the newest controller row at
 or before it (zero-order hold), restricted to the mission: from the tick vehicle 1 started the
 mission clock until it stopped flying it. Time in the result is mission time, as in the other harnesses.
 """
@@ -17,7 +17,7 @@ import numpy as np
 from flightstack.offboard_supervisor import Phase
 from ground.runconfig import RunConfigs
 from ycable.launcher.sitl import run_info
-from ycable.offboard.controller import PHASES, ROW
+from ycable.offboard.recorder import PHASES, ROW
 from ycable.outputs.result import RunResult, build_result
 
 ENGAGED = PHASES.index(Phase.ENGAGED)

@@ -86,7 +86,8 @@ def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.Argument
 def run(args: argparse.Namespace) -> int:
     from ground.offboard_config import load_offboard
     from ground.runconfig import load_run_configs, parse_ports
-    from ycable.offboard.controller import OffboardError, VehicleController, VehicleOptions, run_controllers
+    from ycable.offboard.controller import OffboardError, VehicleController, VehicleOptions
+    from ycable.offboard.runner import run_controllers
 
     install_stop_handlers()  # also when started as `ycable offboard`: Ctrl-C and SIGTERM both hand back
     name = "+".join(f"offboard{i + 1}" for i in args.instance)
@@ -137,4 +138,3 @@ def run(args: argparse.Namespace) -> int:
                          stats["handed_back_because"] or "-", stats["setpoints"])  # fmt: skip
             except Exception:
                 log.exception("vehicle %d: cannot write its records", c.vehicle_id)
-

@@ -640,4 +640,3 @@ def register_inspect(sub: Any) -> None:
     p = sub.add_parser("inspect", help="show both vehicles' MAVLink telemetry live, or replay a .tlog")
     build_parser(p)
     p.set_defaults(func=cmd_inspect)
-

@@ -1,0 +1,273 @@
+"""The offboard controller's MAVLink link to its autopilot (PX4 or ArduPilot), over any pymavlink connection.
+
+:class:`AutopilotLink` finds the one autopilot it may fly (by system id and autopilot type, never
+another vehicle or component on the same link), keeps what its HEARTBEATs and COMMAND_ACKs say
+(armed, mode, a DO_SET_MODE that was accepted but not yet reflected), feeds position, attitude and
+odometry samples to the :class:`~flightstack.telemetry_monitor.TelemetryMonitor`, asks for the
+telemetry rates it needs (and asks again when a stream falls below them), and sends our HEARTBEAT,
+the attitude setpoints and the commands. Everything in and out is recorded in a .tlog. A broken
+datagram or a message it cannot handle is counted and logged; it never takes the loop down.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as M
+
+from flightstack.attitude_setpoint import AttitudeSetpoint
+from flightstack.offboard_supervisor import CMD_ARM, CMD_HOLD, CMD_OFFBOARD
+from flightstack.telemetry_monitor import TelemetryMonitor
+from ground.offboard_config import OffboardConfig
+from mavlink_bridge import autopilot as ap
+from mavlink_bridge.tlog import TlogWriter
+
+log = logging.getLogger("offboard")
+MAX_RX_PER_TICK = 200
+INTERVAL_RECHECK_S = 5.0  # a stream below its rate is re-requested at most this often
+COMPANION_HEARTBEAT_PERIOD_S = 1.0
+GCS_SYSID = 255  # until the autopilot is found: then we share its system id, as a companion computer does
+LINK_COUNTS = ("commands", "acks_accepted", "acks_refused", "rx_messages", "rx_bad", "heartbeats",
+               "interval_requests")  # fmt: skip
+
+Event = Callable[[str, str], None]  # (level "info" | "warning" | "error", text)
+
+
+class AutopilotLink:
+    """One vehicle's link to its autopilot (module docstring)."""
+
+    def __init__(
+        self,
+        vehicle_id: int,
+        url: str,
+        dialect: ap.Dialect,
+        sysid: int,
+        ocfg: OffboardConfig,
+        tel: TelemetryMonitor,
+        tlog_path: Path,
+        event: Event,
+        on_statustext: Callable[[int, str], None],
+        on_release_ack: Callable[[bool, int], None],
+    ) -> None:
+        self.vehicle_id = vehicle_id
+        self.url = url
+        self.dialect = dialect
+        self.sysid = sysid  # the vehicle to fly, never another
+        self.ocfg = ocfg
+        self.tel = tel
+        self.event = event
+        self.on_statustext = on_statustext
+        self.on_release_ack = on_release_ack
+        self.target: tuple[int, int] | None = None  # the autopilot's (system, component)
+        self.armed = False
+        self.custom_mode = 0
+        self.mode_ack_offboard = False  # DO_SET_MODE(offboard) ACCEPTED, until a HEARTBEAT says otherwise
+        self.mode_ack_until_s = -math.inf  # ... but a HEARTBEAT older than the switch may still be in flight
+        self.fatal = ""  # set when the vehicle must not be flown from here (wrong autopilot)
+        self.counts = dict.fromkeys(LINK_COUNTS, 0)
+        self.acks: list[dict[str, object]] = []
+        self._other_systems: set[int] = set()
+        self._last_mode_cmd = ""
+        self._interval_checked_s = -math.inf
+        self._hb_next_s = 0.0
+        self._now_s = 0.0
+        os.environ["MAVLINK20"] = "1"  # ODOMETRY needs MAVLink 2; mavutil picks the dialect version from this
+        mavutil.set_dialect("ardupilotmega")  # common plus ArduPilot's messages
+        self.conn: Any = mavutil.mavlink_connection(url, source_system=GCS_SYSID, source_component=ocfg.component_id)
+        try:
+            self.conn.mav.robust_parsing = True
+            self.tlog = TlogWriter(tlog_path)
+        except BaseException:
+            self.conn.close()
+            raise
+
+    @property
+    def offboard(self) -> bool:
+        """The autopilot follows our setpoints (its HEARTBEAT says so, or it just ACKed the switch)."""
+        return self.dialect.is_offboard(self.custom_mode) or self.mode_ack_offboard
+
+    @property
+    def mode_name(self) -> str:
+        return self.dialect.mode_name(self.custom_mode)
+
+    # --- in -----------------------------------------------------------------------------------------
+    def drain(self, now_s: float) -> None:
+        """Handle everything that has arrived (bounded per tick)."""
+        self._now_s = now_s
+        for _ in range(MAX_RX_PER_TICK):
+            try:
+                m = self.conn.recv_match(blocking=False)
+            except Exception as exc:  # a broken datagram must not take the loop down
+                self.counts["rx_bad"] += 1
+                log.warning("vehicle %d: bad MAVLink data: %s", self.vehicle_id, exc)
+                continue
+            if m is None:
+                return
+            kind = m.get_type()
+            if kind == "BAD_DATA":
+                self.counts["rx_bad"] += 1
+                continue
+            self.counts["rx_messages"] += 1
+            self.tlog.write(self._stamp_us(), m.get_msgbuf())
+            try:
+                self._handle(kind, m, now_s)
+            except Exception:
+                self.counts["rx_bad"] += 1
+                log.exception("vehicle %d: cannot handle %s", self.vehicle_id, kind)
+
+    def _handle(self, kind: str, m: Any, now_s: float) -> None:
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        if kind == "HEARTBEAT":
+            self._on_heartbeat(m, src, now_s)
+            return
+        if src != self.target:
+            return  # only the autopilot we fly: not another component or vehicle on the same link
+        if kind == "LOCAL_POSITION_NED":
+            self.tel.on_position(now_s, m.time_boot_ms * 1e-3, (m.x, m.y, m.z), (m.vx, m.vy, m.vz))
+        elif kind == "ATTITUDE_QUATERNION":
+            self.tel.on_attitude(now_s, (m.q1, m.q2, m.q3, m.q4), (m.rollspeed, m.pitchspeed, m.yawspeed))
+        elif kind == "ODOMETRY":
+            o = m
+            self.tel.on_odometry(now_s, o.time_usec * 1e-6, o.frame_id, o.child_frame_id, (o.x, o.y, o.z),
+                                 tuple(o.q), (o.vx, o.vy, o.vz), (o.rollspeed, o.pitchspeed, o.yawspeed))  # fmt: skip
+        elif kind == "COMMAND_ACK":
+            self._on_ack(m, now_s)
+        elif kind == "STATUSTEXT":
+            text = str(m.text).rstrip("\x00")
+            log.info("vehicle %d autopilot: %s", self.vehicle_id, text)
+            self.on_statustext(int(m.severity), text)
+
+    def _on_heartbeat(self, m: Any, src: tuple[int, int], now_s: float) -> None:
+        if m.autopilot == M.MAV_AUTOPILOT_INVALID or m.type in (M.MAV_TYPE_GCS, M.MAV_TYPE_ONBOARD_CONTROLLER):
+            return
+        if self.target is None:
+            if src[0] != self.sysid:
+                if src[0] not in self._other_systems:
+                    self._other_systems.add(src[0])
+                    log.warning("vehicle %d: ignoring autopilot system %d on %s (flying system %d)",
+                                self.vehicle_id, src[0], self.url, self.sysid)  # fmt: skip
+                return
+            if m.autopilot != self.dialect.autopilot_id:
+                self.fatal = f"system {src[0]} runs MAV_AUTOPILOT {m.autopilot}, not {self.dialect.name}"
+                return
+            self.target = src
+            self.conn.mav.srcSystem = src[0]  # a companion computer shares its vehicle's system id
+            self.conn.target_system, self.conn.target_component = src
+            log.info("vehicle %d: %s autopilot %d/%d (%s)", self.vehicle_id, self.dialect.name, src[0], src[1],
+                     self.dialect.mode_name(int(m.custom_mode)))  # fmt: skip
+            self.request_intervals()
+        if src != self.target:
+            return
+        self.counts["heartbeats"] += 1
+        armed = bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+        mode = int(m.custom_mode)
+        if mode != self.custom_mode or armed != self.armed:
+            log.info("vehicle %d: %s, %s", self.vehicle_id, "armed" if armed else "disarmed",
+                     self.dialect.mode_name(mode))  # fmt: skip
+        self.armed, self.custom_mode = armed, mode
+        if self.dialect.is_offboard(mode) or now_s > self.mode_ack_until_s:
+            self.mode_ack_offboard = False  # the HEARTBEAT is the truth from here on
+
+    def _on_ack(self, m: Any, now_s: float) -> None:
+        ok = m.result == M.MAV_RESULT_ACCEPTED
+        self.counts["acks_accepted" if ok else "acks_refused"] += 1
+        self.acks.append({"command": int(m.command), "result": int(m.result)})
+        if m.command == M.MAV_CMD_DO_SET_MODE and ok and self._last_mode_cmd == CMD_OFFBOARD:
+            self.mode_ack_offboard = True
+            self.mode_ack_until_s = now_s + self.ocfg.mode_retry_s
+        if m.command == M.MAV_CMD_DO_GRIPPER:
+            self.on_release_ack(ok, int(m.result))
+        elif not ok:
+            log.warning("vehicle %d: command %d refused (result %d)", self.vehicle_id, m.command, m.result)
+
+    # --- out ----------------------------------------------------------------------------------------
+    def send(self, msg: Any) -> None:
+        try:
+            buf = msg.pack(self.conn.mav)
+            self.conn.mav.seq = (self.conn.mav.seq + 1) % 256
+            self.conn.write(buf)
+            self.tlog.write(self._stamp_us(), buf)
+        except OSError as exc:
+            log.warning("vehicle %d: send failed: %s", self.vehicle_id, exc)
+
+    def heartbeat(self, now_s: float) -> None:
+        """Our own HEARTBEAT (an onboard controller), once a second."""
+        if now_s < self._hb_next_s:
+            return
+        self._hb_next_s = now_s + COMPANION_HEARTBEAT_PERIOD_S
+        self.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                              M.MAV_STATE_ACTIVE, 3))  # fmt: skip
+
+    def send_setpoint(self, sp: AttitudeSetpoint) -> bool:
+        """SET_ATTITUDE_TARGET of ``sp``, stamped with the autopilot's boot time; False if refused (logged)."""
+        assert self.target is not None
+        t_boot_ms = int(self.tel.pos_boot_s * 1e3) if math.isfinite(self.tel.pos_boot_s) else 0
+        try:
+            msg = ap.set_attitude_target(t_boot_ms, *self.target, tuple(sp.q), sp.thrust)
+        except ValueError as exc:
+            log.error("vehicle %d: %s", self.vehicle_id, exc)
+            return False
+        self.send(msg)
+        return True
+
+    def send_command(self, cmd: str) -> None:
+        """The supervisor's command: arm, switch to our mode, or hand back to the autopilot's hold."""
+        assert self.target is not None
+        if cmd == CMD_ARM:
+            msg = ap.command_long(*self.target, M.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
+        else:
+            params = self.dialect.offboard_params() if cmd == CMD_OFFBOARD else self.dialect.hold_params()
+            msg = ap.command_long(*self.target, M.MAV_CMD_DO_SET_MODE, params)
+            self._last_mode_cmd = cmd
+            if cmd == CMD_HOLD:
+                self.mode_ack_offboard = False
+        log.info("vehicle %d: -> %s", self.vehicle_id, cmd)
+        self.counts["commands"] += 1
+        self.send(msg)
+
+    def send_release(self) -> bool:
+        """MAV_CMD_DO_GRIPPER release; False before the autopilot is found. Its ACK goes to ``on_release_ack``."""
+        if self.target is None:
+            return False
+        log.info("vehicle %d: -> payload release (DO_GRIPPER)", self.vehicle_id)
+        self.counts["commands"] += 1
+        self.send(ap.gripper_release(*self.target))
+        return True
+
+    def request_intervals(self) -> None:
+        assert self.target is not None
+        for name, hz in self.ocfg.stream_rates_hz:
+            msg_id = getattr(M, f"MAVLINK_MSG_ID_{name}")
+            self.send(ap.command_long(*self.target, M.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz)))
+            self.counts["interval_requests"] += 1
+
+    def check_rates(self, now_s: float) -> None:
+        """A stream below its rate is asked for again (an autopilot may have reset its streams)."""
+        if now_s - self._interval_checked_s < INTERVAL_RECHECK_S:
+            return
+        low = []
+        for name, hz in self.ocfg.stream_rates_hz:
+            rate = self.tel.rate_hz(name, now_s)
+            if rate is not None and rate < self.ocfg.min_rate_fraction * hz:
+                low.append(f"{name} {rate:.1f}/{hz:g} Hz")
+        if low:
+            self._interval_checked_s = now_s
+            self.event("warning", "low telemetry rate: " + ", ".join(low))
+            self.request_intervals()
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except Exception:
+            pass
+        self.tlog.close()
+
+    def _stamp_us(self) -> int:
+        return int(time.time() * 1e6)  # a real link: wall time, as MAVProxy records
