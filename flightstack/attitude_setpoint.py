@@ -25,7 +25,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ground.config import VehicleParams
 from ground.kinematics import quat_from_euler
+from ground.offboard_config import OffboardConfig
 
 THRUST_PX4 = "thrust"  # normalized collective thrust (PX4; ArduPilot with GUID_OPTIONS bit 3)
 THRUST_CLIMB_RATE = "climb_rate"  # ArduPilot's default: 0.5 = no climb
@@ -53,6 +55,12 @@ class SetpointLimits:
             raise ValueError(f"unknown thrust meaning {self.meaning!r}")
         if not (self.climb_up_m_s > 0 and self.climb_down_m_s > 0):
             raise ValueError("climb rates must be > 0")
+
+    @classmethod
+    def from_config(cls, ocfg: OffboardConfig, vehicle: VehicleParams, meaning: str) -> SetpointLimits:
+        """The limits ``configs/offboard.toml`` sets for ``vehicle`` under the thrust ``meaning``."""
+        return cls(ocfg.tilt_max_rad, ocfg.thrust_min, ocfg.thrust_max, ocfg.hover_thrust_for(vehicle), meaning,
+                   ocfg.climb_rate_up_m_s, ocfg.climb_rate_down_m_s)  # fmt: skip
 
 
 @dataclass

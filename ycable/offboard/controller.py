@@ -83,10 +83,7 @@ class VehicleController:
         reference = Trajectory(cfgs.scenario.reference)
         self.mission = MissionClock(reference, cfgs.scenario.duration_s) if vid == 1 else None
         meaning = THRUST_PX4 if opts.autopilot == "px4" else ocfg.ardupilot_thrust_meaning
-        limits = SetpointLimits(
-            ocfg.tilt_max_rad, ocfg.thrust_min, ocfg.thrust_max, ocfg.hover_thrust_for(cfgs.vehicle), meaning,
-            ocfg.climb_rate_up_m_s, ocfg.climb_rate_down_m_s,
-        )  # fmt: skip
+        limits = SetpointLimits.from_config(ocfg, cfgs.vehicle, meaning)
         self.settings = LiveSettings(limits, ocfg, arm_requested=opts.arm)
         origin = "configs/offboard.toml" if ocfg.hover_thrust is not None else "the vehicle model (vehicle.toml)"
         log.info("vehicle %d: hover thrust %.3f from %s, thrust meaning %s", vid, limits.hover_thrust, origin,

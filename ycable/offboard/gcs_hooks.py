@@ -61,6 +61,55 @@ def parse_udpout(url: str) -> tuple[str, int]:
     return host, int(port)
 
 
+# name, unit, range, meaning, the SetpointLimits field, to it from the parameter's unit
+OFB_LIMITS = (
+    ("OFB_TILTMAX", "deg", 5.0, 89.0, "tilt limit of the attitude setpoint", "tilt_max_rad", math.radians),
+    ("OFB_THR_MIN", "", 0.0, 0.5, "normalized thrust floor", "thrust_min", float),
+    ("OFB_THR_MAX", "", 0.5, 1.0, "normalized thrust ceiling", "thrust_max", float),
+    ("OFB_THR_HOVER", "", 0.05, 0.95, "normalized thrust that holds the vehicle alone", "hover_thrust", float),
+)
+# name, meaning, the OffboardConfig field (m/s)
+OFB_VELOCITIES = (
+    ("OFB_XY_VEL_MAX", "horizontal speed that hands back", "vel_xy_max_m_s"),
+    ("OFB_Z_VEL_UP", "climb rate that hands back", "vel_z_max_up_m_s"),
+    ("OFB_Z_VEL_DN", "descent rate that hands back", "vel_z_max_dn_m_s"),
+)
+Getter = Callable[[], float]
+Setter = Callable[[float], tuple[bool, str]]
+
+
+def offboard_specs(settings: LiveSettings) -> list[tuple[ParamSpec, Getter, Setter]]:
+    """The OFB_* parameters bound to ``settings``: each spec with its getter and its setter."""
+    out: list[tuple[ParamSpec, Getter, Setter]] = []
+    for name, unit, lo, hi, text, attr, to_internal in OFB_LIMITS:
+        back = math.degrees if to_internal is math.radians else float
+
+        def get(a: str = attr, b: Callable[[float], float] = back) -> float:
+            return b(getattr(settings.limits, a))
+
+        def put(v: float, a: str = attr, f: Callable[[float], float] = to_internal) -> tuple[bool, str]:
+            try:
+                settings.limits = replace(settings.limits, **{a: f(v)})  # SetpointLimits checks the whole set
+            except ValueError as exc:
+                return False, str(exc)
+            log.info("limit %s = %g", a, f(v))
+            return True, ""
+
+        out.append((ParamSpec(name, unit, lo, hi, text, None, None), get, put))
+    for name, text, attr in OFB_VELOCITIES:
+
+        def get_v(a: str = attr) -> float:
+            return float(getattr(settings.ocfg, a))
+
+        def put_v(v: float, a: str = attr) -> tuple[bool, str]:
+            settings.ocfg = replace(settings.ocfg, **{a: v})
+            log.info("limit %s = %g", a, v)
+            return True, ""
+
+        out.append((ParamSpec(name, "m/s", 0.1, 20.0, text, None, None), get_v, put_v))
+    return out
+
+
 class GcsHooks:
     """Vehicle ``vehicle_id``'s ground-station link and what it may do (module docstring)."""
 
@@ -126,36 +175,5 @@ class GcsHooks:
         return M.MAV_RESULT_UNSUPPORTED, ""
 
     def _offboard_params(self) -> None:
-        lim = (
-            ("OFB_TILTMAX", "deg", 5.0, 89.0, "tilt limit of the attitude setpoint", "tilt_max_rad", math.radians),
-            ("OFB_THR_MIN", "", 0.0, 0.5, "normalized thrust floor", "thrust_min", float),
-            ("OFB_THR_MAX", "", 0.5, 1.0, "normalized thrust ceiling", "thrust_max", float),
-            ("OFB_THR_HOVER", "", 0.05, 0.95, "normalized thrust that holds the vehicle alone", "hover_thrust", float),
-        )
-        for name, unit, lo, hi, text, attr, to_internal in lim:
-            back = math.degrees if to_internal is math.radians else float
-            self.params.add_hooked(ParamSpec(name, unit, lo, hi, text, None, None),
-                                   lambda a=attr, b=back: b(getattr(self.settings.limits, a)),
-                                   lambda v, a=attr, f=to_internal: self._set_limit(a, f(v)))  # fmt: skip
-        vel = (
-            ("OFB_XY_VEL_MAX", "horizontal speed that hands back", "vel_xy_max_m_s"),
-            ("OFB_Z_VEL_UP", "climb rate that hands back", "vel_z_max_up_m_s"),
-            ("OFB_Z_VEL_DN", "descent rate that hands back", "vel_z_max_dn_m_s"),
-        )
-        for name, text, attr in vel:
-            self.params.add_hooked(ParamSpec(name, "m/s", 0.1, 20.0, text, None, None),
-                                   lambda a=attr: float(getattr(self.settings.ocfg, a)),
-                                   lambda v, a=attr: self._set_ocfg(a, v))  # fmt: skip
-
-    def _set_limit(self, attr: str, value: float) -> tuple[bool, str]:
-        try:
-            self.settings.limits = replace(self.settings.limits, **{attr: value})  # checks the whole set
-        except ValueError as exc:
-            return False, str(exc)
-        log.info("vehicle %d: limit %s = %g", self.vehicle_id, attr, value)
-        return True, ""
-
-    def _set_ocfg(self, attr: str, value: float) -> tuple[bool, str]:
-        self.settings.ocfg = replace(self.settings.ocfg, **{attr: value})
-        log.info("vehicle %d: limit %s = %g", self.vehicle_id, attr, value)
-        return True, ""
+        for spec, get, put in offboard_specs(self.settings):
+            self.params.add_hooked(spec, get, put)
