@@ -28,7 +28,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from ground.config import ETA_CHANNELS, XI_CHANNELS, Gains, check_stability_condition, load_gains
+from ground.config import ETA_CHANNELS, XI_CHANNELS, Gains, check_stability_condition
 from ground.config_file import ConfigError
 
 PARAM_ID_LEN = 16  # MAVLink param_id: char[16], not null-terminated when exactly 16 long
@@ -453,14 +453,3 @@ class ParamTable:
             self._form_l_value = form_l
         self.gains = candidate
         return candidate
-
-
-def markdown_table(table: ParamTable | None = None) -> str:
-    """The README's parameter table: name, unit, range, default (configs/gains.toml), meaning."""
-    table = table or ParamTable(load_gains(), 1)
-    rows = ["| name | unit | range | default | meaning |", "|---|---|---|---|---|"]
-    for s in table.specs:
-        default = "scenario's L_d" if s.name == FORM_L else f"{table.get(s.name):.6g}"
-        meaning = s.description.replace("|", "\\|")
-        rows.append(f"| `{s.name}` | {s.unit} | [{s.min:g}, {s.max:g}] | {default} | {meaning} |")
-    return "\n".join(rows) + "\n"

@@ -41,7 +41,7 @@ class VehicleProcess:
 
 @contextmanager
 def vehicle_mode_plant(tmp_path: Path, com_of_loss_t_s: float, duration_s: float = 120.0) -> Iterator[VehicleProcess]:
-    """``python -m sim_plant scenario1 --vehicle-mode`` on free ports, stopped whatever happens."""
+    """``ycable plant scenario1 --vehicle-mode`` on free ports, stopped whatever happens."""
     ports = free_ports(N_PORTS)
     out, stderr_path = tmp_path / "run", tmp_path / "plant.stderr.log"
     argv = [sys.executable, "-m", "ycable", "plant", "scenario1", "--out", str(out), "--vehicle-mode", "--duration",

@@ -17,6 +17,8 @@ import pytest
 from ground.config_file import CONFIG_DIR
 from ground.log_rows import COLUMNS
 from ycable import cli
+from ycable.cli import sim as cli_sim
+from ycable.cli import sweep
 from ycable.outputs import run_folder as output
 
 DURATION_S = 2.0
@@ -42,7 +44,7 @@ def _broken_scenario(tmp_path: Path, old: str, new: str) -> Path:
 
 
 def _console_script() -> list[str]:
-    """The installed ``ycable`` entry point next to the interpreter, else ``python -m ycable.cli``."""
+    """The installed ``ycable`` entry point next to the interpreter, else ``python -m ycable``."""
     script = Path(sys.executable).parent / "ycable"
     return [str(script)] if script.exists() else [sys.executable, "-m", "ycable"]
 
@@ -169,7 +171,7 @@ def test_sweep_with_no_ude(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert [r["case"] for r in rows] == ["eps0.5", "eps2", "noude"]
     assert [r["ude"] for r in rows] == ["True", "True", "False"]
     assert [r["epsilon"] for r in rows] == ["0.5", "2", ""]
-    assert set(cli.SWEEP_COLUMNS) == set(rows[0])
+    assert set(sweep.SWEEP_COLUMNS) == set(rows[0])
     err_max = [float(r["formation_size_error_max_m"]) for r in rows]
     assert err_max[0] < err_max[1] < err_max[2]  # Theorem 1 (ii) and Figure 12: smaller epsilon, smaller error
     for r in rows:
@@ -191,7 +193,7 @@ def test_extra_subcommands_plug_in(capsys: pytest.CaptureFixture[str]) -> None:
     parser = cli.build_parser([*cli.SUBCOMMANDS, register_hello])
     args = parser.parse_args(["hello"])
     assert args.func(args) == 0
-    assert parser.parse_args(["sim", "scenario4"]).func is cli.cmd_sim
+    assert parser.parse_args(["sim", "scenario4"]).func is cli_sim.cmd_sim
 
 
 @pytest.mark.processes

@@ -27,7 +27,9 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from mavlink_bridge.gcs import NAMED_VALUES
 from ycable.cli import main as ycable_main
-from ycable.tools.inspector import KNOWN_NAMES, InspectorState, Screen, register_inspect, run
+from ycable.tools.inspector import Screen, register_inspect, run
+from ycable.tools.inspector_render import render
+from ycable.tools.inspector_state import KNOWN_NAMES, InspectorState
 
 REPO = Path(__file__).resolve().parents[1]
 ARMED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -134,7 +136,7 @@ def two_vehicles_one_second() -> InspectorState:
 
 def test_state_renders_both_vehicles_with_their_values_and_rates() -> None:
     state = two_vehicles_one_second()
-    text = state.render(1.0)
+    text = render(state, 1.0)
     b1, b2 = block(text, 1), block(text, 2)
     assert "2 vehicles" in text
     assert "ARMED  ACTIVE" in b1 and "QUADROTOR / GENERIC" in b1
@@ -168,7 +170,7 @@ def test_a_silent_vehicle_is_lost_after_5_s_and_its_rates_decay() -> None:
         feed(state, t, v1.heartbeat(armed=True))
     assert not state.is_lost(2, 6.0)  # exactly 5 s: not yet
     assert state.is_lost(2, 6.01) and not state.is_lost(1, 6.01)
-    text = state.render(7.0)
+    text = render(state, 7.0)
     b1, b2 = block(text, 1), block(text, 2)
     assert "** LOST **" in b2 and "LOST (no heartbeat for 6.0 s)" in b2
     assert "LOST" not in b1 and "OK (heartbeat 0.0 s ago)" in b1
@@ -191,7 +193,7 @@ def test_link_health_counts_gaps_bad_data_non_finite_and_reported_errors() -> No
     feed(state, 0.3, gcs_heartbeat.pack(gcs))
     chunk1 = "x" * 50
     feed(state, 0.4, v1.statustext(chunk1, mavlink.MAV_SEVERITY_WARNING, 7, 0), v1.statustext("end", 4, 7, 1))
-    text = state.render(0.5)
+    text = render(state, 0.5)
     b1 = block(text, 1)
     assert "seq lost 4" in b1 and "non-finite 1" in b1  # 3 skipped + the corrupted one
     assert "reported: comm errors 4, drop 2.5%" in b1

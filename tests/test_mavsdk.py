@@ -1,6 +1,6 @@
 """MAVSDK (the PyPI ctypes binding, no mavsdk_server) flies the vehicle-mode plant as it would fly PX4.
 
-``python -m sim_plant scenario1 --vehicle-mode`` runs as a real process on free ports. MAVSDK listens on
+``ycable plant scenario1 --vehicle-mode`` runs as a real process on free ports. MAVSDK listens on
 vehicle 1's API_REMOTE port (``udpin``, like ``udpin://0.0.0.0:14540`` against PX4 SITL), discovers the
 autopilot, reads its telemetry, arms it and flies it with offboard attitude setpoints; vehicle 2 is armed
 with a raw COMMAND_LONG so the physics leaves the stand. Then the setpoint stream stops and PX4's

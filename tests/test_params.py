@@ -14,8 +14,8 @@ from mavlink_bridge.params import (
     PARAM_ID_LEN,
     ParamFileError,
     ParamTable,
-    markdown_table,
 )
+from ycable.tools.param_docs import markdown_table
 
 # Table 3 of the paper: channel -> (k_p, k_d, alpha, beta, T*); epsilon = 1, l1 = l2 = 100
 TABLE_3 = {

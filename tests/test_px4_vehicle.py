@@ -464,7 +464,7 @@ def test_sys_status_sensor_health_and_prearm_like_px4(rig: Rig) -> None:
     assert not m.onboard_control_sensors_present & mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
 
 
-# --- the vehicle-mode process (python -m sim_plant --vehicle-mode) over real UDP --------------------------------------
+# --- the vehicle-mode process (ycable plant --vehicle-mode) over real UDP --------------------------------------
 REPO = Path(__file__).resolve().parents[1]
 PROC_COM_OF_LOSS_T_S = 0.7  # not the default 1 s: --com-of-loss-t must reach the vehicles
 API_REMOTE0, API_LOCAL0 = 5, 7  # indices in SitlConfig.all_ports() order; vehicle 2 at +1

@@ -1,4 +1,4 @@
-"""``python -m flightstack --instance N``: one vehicle's flight-stack process (also ``ycable flightstack``)."""
+"""``ycable flightstack SCENARIO --instance N``: one vehicle's flight-stack process of a SITL run."""
 
 from __future__ import annotations
 
@@ -9,12 +9,13 @@ from dataclasses import replace
 from pathlib import Path
 
 from ground.config_file import ConfigError
-from ground.runconfig import PORTS_HELP
+from ground.runconfig import PORTS_HELP, load_run_configs, parse_ports
+from ycable.harness.flightstack_process import FlightStackProcess
 from ycable.process import install_stop_handlers
 
 
-def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
-    ap = ap or argparse.ArgumentParser(prog="python -m flightstack", description=__doc__)
+def build_parser(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add this process's arguments to ``ap`` (the ``ycable`` subcommand's parser)."""
     ap.add_argument("scenario", help="scenario name or TOML path (vehicle 1 flies its reference as a mission)")
     ap.add_argument("--instance", type=int, choices=(0, 1), required=True, help="0: vehicle 1, 1: vehicle 2")
     ap.add_argument("--out", type=Path, required=True, help="run folder (log rows, stats, .tlog)")
@@ -29,8 +30,6 @@ def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.Argument
 
 
 def run(args: argparse.Namespace) -> int:
-    from ground.runconfig import load_run_configs, parse_ports
-    from ycable.harness.flightstack_process import FlightStackProcess
 
     install_stop_handlers()  # SIGTERM unwinds like Ctrl-C: sockets, Zenoh and the records close cleanly
 

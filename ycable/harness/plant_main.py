@@ -1,4 +1,4 @@
-"""``python -m sim_plant``: the plant process of a SITL run (also ``ycable plant``)."""
+"""``ycable plant SCENARIO``: the plant process of a SITL run (``--vehicle-mode``: behind simulated autopilots)."""
 
 from __future__ import annotations
 
@@ -8,13 +8,17 @@ import sys
 from pathlib import Path
 
 from ground.config_file import ConfigError
-from ground.runconfig import PORTS_HELP, RunConfigs
+from ground.offboard_config import load_offboard
+from ground.runconfig import PORTS_HELP, RunConfigs, load_run_configs, parse_ports
 from ground.sitl_config import SitlConfig
+from sim_plant.arducopter_vehicle import GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST
+from sim_plant.server import LockstepError, PlantServer
+from sim_plant.vehicle_mode import ArduPilotParams, VehicleModeServer
 from ycable.process import install_stop_handlers
 
 
-def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
-    ap = ap or argparse.ArgumentParser(prog="python -m sim_plant", description=__doc__)
+def build_parser(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add this process's arguments to ``ap`` (the ``ycable`` subcommand's parser)."""
     ap.add_argument("scenario", help="scenario name or TOML path")
     ap.add_argument("--out", type=Path, required=True, help="run folder for the plant's log rows and stats")
     ap.add_argument("--ports", default=None, help=PORTS_HELP)
@@ -45,8 +49,6 @@ def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.Argument
 
 
 def run(args: argparse.Namespace) -> int:
-    from ground.runconfig import load_run_configs, parse_ports
-    from sim_plant.server import LockstepError, PlantServer
 
     install_stop_handlers()  # SIGTERM unwinds like Ctrl-C: sockets, Zenoh and the records close cleanly
 
@@ -79,9 +81,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_vehicle_mode(args: argparse.Namespace, cfg: RunConfigs, sitl: SitlConfig) -> int:
-    from ground.offboard_config import load_offboard
-    from sim_plant.arducopter_vehicle import GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST
-    from sim_plant.vehicle_mode import ArduPilotParams, VehicleModeServer
 
     try:
         ardupilot = None

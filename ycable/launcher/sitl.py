@@ -1,7 +1,7 @@
 """The SITL launcher: plant and both flight stacks as separate OS processes, then one run folder.
 
-It moves the run to free ports (unless given ports), starts ``python -m sim_plant`` and
-``python -m flightstack --instance 0|1``, watches them, and stops them all on completion, on
+It moves the run to free ports (unless given ports), starts ``ycable plant`` and
+``ycable flightstack --instance 0|1`` (as ``python -m ycable``), watches them, and stops them all on completion, on
 Ctrl-C, or when any one fails (naming it, with the last lines of its stderr). The outputs are the
 same as ``ycable sim``'s, plus one .tlog per flight-stack HIL link and each process's log.
 """

@@ -16,15 +16,18 @@ from dataclasses import replace
 from pathlib import Path
 
 from ground.config_file import ConfigError
-from ground.runconfig import PORTS_HELP
+from ground.offboard_config import load_offboard
+from ground.runconfig import PORTS_HELP, load_run_configs, parse_ports
+from ycable.offboard.controller import OffboardError, VehicleController, VehicleOptions
+from ycable.offboard.runner import run_controllers
 from ycable.process import install_stop_handlers
 
 EXIT_CONFIG = 2
 EXIT_NO_VEHICLE = 3
 
 
-def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
-    ap = ap or argparse.ArgumentParser(prog="ycable offboard", description=__doc__)
+def build_parser(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add this process's arguments to ``ap`` (the ``ycable`` subcommand's parser)."""
     ap.add_argument(
         "--instance",
         type=int,
@@ -84,10 +87,6 @@ def build_parser(ap: argparse.ArgumentParser | None = None) -> argparse.Argument
 
 
 def run(args: argparse.Namespace) -> int:
-    from ground.offboard_config import load_offboard
-    from ground.runconfig import load_run_configs, parse_ports
-    from ycable.offboard.controller import OffboardError, VehicleController, VehicleOptions
-    from ycable.offboard.runner import run_controllers
 
     install_stop_handlers()  # also when started as `ycable offboard`: Ctrl-C and SIGTERM both hand back
     name = "+".join(f"offboard{i + 1}" for i in args.instance)

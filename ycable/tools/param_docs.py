@@ -15,10 +15,21 @@ from pathlib import Path
 from flightstack.attitude_setpoint import THRUST_PX4, SetpointLimits
 from ground.config import load_gains, load_vehicle
 from ground.offboard_config import load_offboard
-from mavlink_bridge.params import ParamTable, markdown_table
+from mavlink_bridge.params import FORM_L, ParamTable
 from ycable.offboard.gcs_hooks import LiveSettings, offboard_specs
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "ground-station.md"
+
+
+def markdown_table(table: ParamTable | None = None) -> str:
+    """A parameter table as markdown: name, unit, range, default (configs/gains.toml), meaning."""
+    table = table or ParamTable(load_gains(), 1)
+    rows = ["| name | unit | range | default | meaning |", "|---|---|---|---|---|"]
+    for s in table.specs:
+        default = "scenario's L_d" if s.name == FORM_L else f"{table.get(s.name):.6g}"
+        meaning = s.description.replace("|", "\\|")
+        rows.append(f"| `{s.name}` | {s.unit} | [{s.min:g}, {s.max:g}] | {default} | {meaning} |")
+    return "\n".join(rows) + "\n"
 
 
 def tables() -> dict[str, str]:

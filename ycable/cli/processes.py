@@ -1,0 +1,27 @@
+"""The subcommands that are processes of a run: ``ycable plant``, ``ycable flightstack``, ``ycable offboard``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import ycable.harness.flightstack_main as fs_main
+import ycable.harness.plant_main as plant_main
+import ycable.offboard.main as ob_main
+
+
+def register_plant(sub: Any) -> None:
+    p = sub.add_parser("plant", help="the SITL plant process (started by ycable sitl)")
+    plant_main.build_parser(p)
+    p.set_defaults(func=plant_main.run)
+
+
+def register_flightstack(sub: Any) -> None:
+    p = sub.add_parser("flightstack", help="one SITL flight-stack process (started by ycable sitl)")
+    fs_main.build_parser(p)
+    p.set_defaults(func=fs_main.run)
+
+
+def register_offboard(sub: Any) -> None:
+    p = sub.add_parser("offboard", help="fly the cooperative position loop on PX4/ArduPilot vehicles over MAVLink")
+    ob_main.build_parser(p)
+    p.set_defaults(func=ob_main.run)
