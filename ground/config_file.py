@@ -24,6 +24,9 @@ class ConfigError(ValueError):
         super().__init__(f"{file}: {key}: {message}")
 
 
+REQUIRED = object()  # the default of a key that must be present
+
+
 class Table:
     """Reads typed values from one TOML table, remembering the file and key path for errors."""
 
@@ -61,7 +64,8 @@ class Table:
             raise self.error(name, "must be an array of tables")
         return [Table(v, self.file, f"{self.key(name)}[{i}].") for i, v in enumerate(value)]
 
-    def _get(self, name: str, default: Any) -> Any:
+    def raw(self, name: str, default: Any = REQUIRED) -> Any:
+        """The value as written, of any type (marked read); for the few keys a loader checks itself."""
         self.used.add(name)
         if name not in self.data:
             if default is REQUIRED:
@@ -79,7 +83,7 @@ class Table:
         lt: float | None = None,
         le: float | None = None,
     ) -> float:
-        value = self._get(name, REQUIRED if default is None else default)
+        value = self.raw(name, REQUIRED if default is None else default)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(name, f"must be a number, got {value!r}")
         value = float(value)
@@ -96,7 +100,7 @@ class Table:
         return value
 
     def vector(self, name: str, size: int, default: Any = None) -> tuple[float, ...]:
-        value = self._get(name, REQUIRED if default is None else default)
+        value = self.raw(name, REQUIRED if default is None else default)
         if not isinstance(value, (list, tuple)) or len(value) != size:
             raise self.error(name, f"must be a list of {size} numbers, got {value!r}")
         out = []
@@ -107,7 +111,7 @@ class Table:
         return tuple(out)
 
     def points(self, name: str) -> tuple[tuple[float, float], ...]:
-        value = self._get(name, REQUIRED)
+        value = self.raw(name, REQUIRED)
         if not isinstance(value, list) or len(value) < 2:
             raise self.error(name, "must be a list of at least two [x, y] points")
         pts = []
@@ -120,7 +124,7 @@ class Table:
         return tuple(pts)
 
     def string(self, name: str, default: Any = None, choices: tuple[str, ...] | None = None) -> str:
-        value = self._get(name, REQUIRED if default is None else default)
+        value = self.raw(name, REQUIRED if default is None else default)
         if not isinstance(value, str):
             raise self.error(name, f"must be a string, got {value!r}")
         if choices is not None and value not in choices:
@@ -128,7 +132,7 @@ class Table:
         return value
 
     def boolean(self, name: str, default: Any = None) -> bool:
-        value = self._get(name, REQUIRED if default is None else default)
+        value = self.raw(name, REQUIRED if default is None else default)
         if not isinstance(value, bool):
             raise self.error(name, f"must be true or false, got {value!r}")
         return value
@@ -138,9 +142,6 @@ class Table:
         unknown = sorted(set(self.data) - self.used)
         if unknown:
             raise self.error(unknown[0], "unknown key")
-
-
-REQUIRED = object()
 
 
 def read_toml(path: Path) -> dict[str, Any]:

@@ -76,7 +76,7 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
     loop = root.table("position_loop")
     mode, lim, thr, ap = root.table("mode"), root.table("limits"), root.table("thrust"), root.table("ardupilot")
     rates = tuple((name, tel.number(name, gt=0, le=1000)) for name in TELEMETRY_STREAMS)
-    hover_raw = thr._get("hover_thrust", "model")
+    hover_raw = thr.raw("hover_thrust", "model")
     if hover_raw == "model":
         hover: float | None = None
     elif isinstance(hover_raw, (str, bool)):

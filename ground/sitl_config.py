@@ -81,7 +81,7 @@ def load_sitl(path: str | Path | None = None) -> SitlConfig:
         raise vm.error("release_hook_vehicle", f"must be 1 or 2 (whose gripper opens the hook), got {hook:g}")
     hil_base = _port(hil, "base_port")
     zen_base = _port(zen, "base_port")
-    routers = zen._get("router_endpoints", [])
+    routers = zen.raw("router_endpoints", [])
     if not isinstance(routers, list) or not all(isinstance(r, str) for r in routers):
         raise zen.error("router_endpoints", "must be a list of endpoint strings like 'tcp/host:7447'")
     ids = mav.vector("system_ids", 2)

@@ -80,7 +80,7 @@ from ground.kinematics import quat_from_euler
 from ground.sitl_config import GCS_STREAMS
 from mavlink_bridge.params import ParamTable
 from mavlink_bridge.server.commands import as_int
-from mavlink_bridge.server.component import UINT16_MAX, UINT32_MAX, Address, ServerComponent
+from mavlink_bridge.server.component import UINT16_MAX, UINT32_MAX, Address, ServerComponent, ServerOwner
 from mavlink_bridge.server.endpoint import GroundStations
 from mavlink_bridge.server.param_server import ParamServer
 from mavlink_bridge.tlog import TlogWriter
@@ -187,7 +187,7 @@ def _clip_u16(n: int) -> int:
     return max(0, min(UINT16_MAX, int(n)))
 
 
-class GcsLink:
+class GcsLink(ServerOwner):
     """MAVLink ground-station endpoint of one controller (see the module docstring).
 
     ``truth`` returns a dict with any of ``L``, ``alpha``, ``beta``, ``tension`` (SI units);
@@ -255,27 +255,6 @@ class GcsLink:
 
     # --- public ---------------------------------------------------------------------------------
     @property
-    def address(self) -> Address:
-        """The (host, port) the link listens on."""
-        return self.server.address
-
-    @property
-    def sysid(self) -> int:
-        return self.server.sysid
-
-    @property
-    def armed(self) -> bool:
-        return self.server.armed
-
-    @armed.setter
-    def armed(self, value: bool) -> None:
-        self.server.armed = bool(value)
-
-    @property
-    def custom_mode(self) -> int:
-        return self.server.custom_mode
-
-    @property
     def tlog(self) -> TlogWriter | None:
         return self.server.endpoint.tlog
 
@@ -326,19 +305,6 @@ class GcsLink:
         self.server.receive()
         self._param_server.service()
         self.server.send_due()
-
-    def statustext(self, severity: int, text: str) -> None:
-        """Send an event to every ground station (split into 50-character chunks when longer)."""
-        self.server.statustext(severity, text)
-
-    def close(self) -> None:
-        self.server.close()
-
-    def __enter__(self) -> GcsLink:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # --- commands -------------------------------------------------------------------------------
     def _forward(self, command: int, params: list[float]) -> int:

@@ -73,7 +73,7 @@ from mavlink_bridge.modes import (
     PX4_MAIN_MODE_OFFBOARD,
     PX4_MAIN_MODE_POSCTL,
 )
-from mavlink_bridge.server.component import UINT16_MAX, Address, ServerComponent
+from mavlink_bridge.server.component import UINT16_MAX, Address, ServerComponent, ServerOwner
 from mavlink_bridge.server.endpoint import LastSender
 from sim_plant.onboard_controller import OnboardController
 from sim_plant.plant import Plant
@@ -120,7 +120,7 @@ COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
 VEHICLE_STATS = ("rejected_setpoints", "accepted_setpoints", "offboard_losses", "nan_rejects")
 
 
-class Px4Vehicle:
+class Px4Vehicle(ServerOwner):
     """Vehicle ``index`` (0/1) of ``plant`` as a PX4 vehicle on a MAVLink UDP offboard port.
 
     The dialect lives in the class attributes and the ``_cmd_set_mode`` / ``_check_offboard_loss`` /
@@ -186,23 +186,6 @@ class Px4Vehicle:
 
     # --- public API ---------------------------------------------------------------------------------
     @property
-    def address(self) -> Address:
-        """The bound (host, port) of the vehicle's UDP socket."""
-        return self.server.address
-
-    @property
-    def sysid(self) -> int:
-        return self.server.sysid
-
-    @property
-    def armed(self) -> bool:
-        return self.server.armed
-
-    @property
-    def custom_mode(self) -> int:
-        return self.server.custom_mode
-
-    @property
     def mode_name(self) -> str:
         return self.MODE_NAMES[self.custom_mode]
 
@@ -242,18 +225,6 @@ class Px4Vehicle:
         if not ok:  # the mixer left the motors untouched
             self.stats["nan_rejects"] += 1
         return ctl.motors.copy()
-
-    def statustext(self, severity: int, text: str) -> None:
-        self.server.statustext(severity, text)
-
-    def close(self) -> None:
-        self.server.close()
-
-    def __enter__(self) -> Px4Vehicle:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # --- commander ------------------------------------------------------------------------------------
     def _set_time(self, t_s: float) -> None:

@@ -10,7 +10,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from ycable.launcher.sitl import free_ports
+from ycable.launcher.children import free_ports
 
 REPO = Path(__file__).resolve().parents[1]
 N_PORTS = 9  # sitl.toml's ports of one run (SitlConfig.all_ports)

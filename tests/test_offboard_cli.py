@@ -13,7 +13,7 @@ from processes import stop
 
 from ground.config_file import CONFIG_DIR
 from ground.sitl_config import load_sitl
-from ycable.launcher.sitl import free_ports
+from ycable.launcher.children import free_ports
 
 pytestmark = pytest.mark.processes  # ycable offboard as a real process
 

@@ -29,7 +29,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from ground.offboard_config import load_offboard
 from ground.sitl_config import load_sitl
-from ycable.launcher.sitl import free_ports
+from ycable.launcher.children import free_ports
 
 pytestmark = pytest.mark.processes  # the plant and ycable offboard as real processes
 
@@ -191,8 +191,10 @@ def _vehicles(f: Formation) -> list[dict[str, object]]:
 def test_telemetry_loss_hands_back_to_hold(formation: Formation) -> None:
     cfg = load_offboard()
     assert formation.relay is not None
+    # every stream stops at once: the one whose last sample is older goes stale first
     formation.relay.cut_telemetry = True
-    dt = formation.wait_for("offboard1", r"handing back to the autopilot's hold: telemetry: position stale", 5.0)
+    dt = formation.wait_for("offboard1", r"handing back to the autopilot's hold: telemetry: (position|attitude) stale",
+                            5.0)  # fmt: skip
     print(f"telemetry cut -> hand-back after {dt * 1e3:.0f} ms (stale timeout {cfg.stale_timeout_s:g} s)")
     assert dt < cfg.stale_timeout_s + 0.25
     formation.wait_for("offboard2", "handing back to the autopilot's hold: peer handed its vehicle back", 2.0)

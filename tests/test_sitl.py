@@ -22,7 +22,8 @@ from ground.config import load_gains, load_vehicle
 from ground.peer_packet import PeerPacket
 from ground.scenario import load_scenario
 from ycable.harness.sim import Simulation
-from ycable.launcher.sitl import SitlError, SitlRun, free_ports, run_sitl
+from ycable.launcher.children import SitlError, free_ports
+from ycable.launcher.sitl import SitlRun, run_sitl
 from ycable.outputs.result import RunResult
 from zenoh_link.codec import PACKET_SIZE, encode
 

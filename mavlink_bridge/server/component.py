@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
+from typing import Self
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -261,3 +262,44 @@ class ServerComponent:
         if msg_id is None:
             return mavlink.MAV_RESULT_DENIED
         return self.reply_message(msg_id, addr)
+
+
+class ServerOwner:
+    """What a link built on a :class:`ServerComponent` shows of it (its address, identity, arming and
+    mode), and its closing; the GCS link and the simulated vehicles share this."""
+
+    server: ServerComponent
+
+    @property
+    def address(self) -> Address:
+        """The (host, port) the link listens on."""
+        return self.server.address
+
+    @property
+    def sysid(self) -> int:
+        return self.server.sysid
+
+    @property
+    def armed(self) -> bool:
+        return self.server.armed
+
+    @armed.setter
+    def armed(self, value: bool) -> None:
+        self.server.armed = bool(value)
+
+    @property
+    def custom_mode(self) -> int:
+        return self.server.custom_mode
+
+    def statustext(self, severity: int, text: str) -> None:
+        """Send an event to every ground station (split into 50-character chunks when longer)."""
+        self.server.statustext(severity, text)
+
+    def close(self) -> None:
+        self.server.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

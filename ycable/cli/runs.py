@@ -19,7 +19,8 @@ from ycable.cli.common import (
     user_input,
 )
 from ycable.cli.sim import report_run
-from ycable.launcher.sitl import SitlError, run_sitl
+from ycable.launcher.children import SitlError
+from ycable.launcher.sitl import run_sitl
 from ycable.launcher.sitl_offboard import run_sitl_offboard
 from ycable.outputs import run_folder as output
 from ycable.outputs.result import RunResult

@@ -10,11 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
-import socket
-import subprocess
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -25,44 +20,8 @@ import numpy as np
 
 from ground.runconfig import RunConfigs, load_run_configs
 from ground.sitl_config import SitlConfig
+from ycable.launcher.children import FAIL_GRACE_S, Child, SitlError, free_ports, pin, spawn, stop_all, ycable_argv
 from ycable.outputs.result import RunInfo, RunResult, build_result
-
-STOP_GRACE_S = 3.0  # SIGTERM -> SIGKILL
-FAIL_GRACE_S = 0.5  # after one process fails, the others get this long to notice and log it
-TAIL_LINES = 12
-
-
-class SitlError(RuntimeError):
-    """A SITL process failed; the message names it and quotes its last stderr lines."""
-
-
-def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
-    """n distinct TCP ports that are free right now (held open together while choosing)."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            s.bind((host, 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-@dataclass
-class Child:
-    name: str
-    proc: subprocess.Popen[bytes]
-    stderr_path: Path
-    returncode: int | None = None
-
-    def tail(self, n: int = TAIL_LINES) -> str:
-        try:
-            lines = self.stderr_path.read_text(errors="replace").splitlines()
-        except OSError:
-            return ""
-        return "\n".join(lines[-n:])
 
 
 @dataclass
@@ -83,44 +42,6 @@ class SitlRun:
 
     def child(self, name: str) -> Child:
         return next(c for c in self.children if c.name == name)
-
-
-def _spawn(name: str, argv: list[str], out_dir: Path) -> Child:
-    err_path = out_dir / f"{name}.stderr.log"
-    err = err_path.open("wb")
-    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=err, stderr=err, start_new_session=True)
-    err.close()
-    return Child(name, proc, err_path)
-
-
-def _pin(children: list[Child]) -> None:
-    """Spread the processes over the CPUs: the plant shares CPU 0 with vehicle 1's stack (it is idle
-    while the stacks compute) and vehicle 2's stack gets CPU 1, so the two stacks run in parallel
-    instead of preempting the plant between its two sends. Timing only; results never depend on it."""
-    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    if len(cpus) < 2:
-        return
-    plan = {"plant": cpus[0], "flightstack0": cpus[0], "flightstack1": cpus[1]}
-    for c in children:
-        try:
-            os.sched_setaffinity(c.proc.pid, {plan[c.name]})
-        except OSError:
-            pass
-
-
-def _stop(children: list[Child]) -> None:
-    """SIGTERM, then SIGKILL after a grace period: no orphans, no ports left bound."""
-    for c in children:
-        if c.proc.poll() is None:
-            c.proc.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + STOP_GRACE_S
-    for c in children:
-        try:
-            c.proc.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            c.proc.kill()
-            c.proc.wait()
-        c.returncode = c.proc.returncode
 
 
 def run_sitl(
@@ -152,7 +73,7 @@ def run_sitl(
         common += ["--duration", repr(duration_s)]
     if config_dir is not None:
         common += ["--config-dir", str(config_dir)]
-    plant_argv = [sys.executable, "-m", "ycable", "plant", *common]
+    plant_argv = ycable_argv("plant", *common)
     stack_args: list[str] = []
     if realtime:
         plant_argv += ["--realtime", "--speed", repr(speed)]
@@ -163,18 +84,18 @@ def run_sitl(
         stack_args.append("--no-ude")
     run = SitlRun(out_dir, sitl)
     try:
-        run.children.append(_spawn("plant", plant_argv, out_dir))
+        run.children.append(spawn("plant", plant_argv, out_dir))
         for i in (0, 1):
-            argv = [sys.executable, "-m", "ycable", "flightstack", "--instance", str(i), *common, *stack_args]
-            run.children.append(_spawn(f"flightstack{i}", argv, out_dir))
-        _pin(run.children)
+            argv = ycable_argv("flightstack", "--instance", str(i), *common, *stack_args)
+            run.children.append(spawn(f"flightstack{i}", argv, out_dir))
+        pin(run.children)
         if on_started is not None:
             on_started(run)
         _watch(run)
     except BaseException:
-        _stop(run.children)
+        stop_all(run.children)
         raise
-    _stop(run.children)
+    stop_all(run.children)
     return _collect(run, cfgs, ude)
 
 
@@ -190,7 +111,7 @@ def _watch(run: SitlRun) -> None:
             pending.remove(c)
             if rc != 0:
                 time.sleep(FAIL_GRACE_S)  # e.g. vehicle 1 logs the peer loss it saw through liveliness
-                _stop(run.children)
+                stop_all(run.children)
                 how = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
                 raise SitlError(f"{c.name} failed ({how}); its last stderr lines:\n{c.tail()}")
         time.sleep(0.02)

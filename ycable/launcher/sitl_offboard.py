@@ -15,14 +15,23 @@ from __future__ import annotations
 
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 from ground.runconfig import load_run_configs
+from ycable.launcher.children import (
+    FAIL_GRACE_S,
+    STOP_GRACE_S,
+    Child,
+    SitlError,
+    free_ports,
+    spawn,
+    stop_all,
+    ycable_argv,
+)
 from ycable.launcher.offboard_result import offboard_result
-from ycable.launcher.sitl import FAIL_GRACE_S, STOP_GRACE_S, Child, SitlError, SitlRun, _spawn, _stop, free_ports
+from ycable.launcher.sitl import SitlRun
 from ycable.outputs.result import RunResult
 
 START_MARGIN_S = 30.0  # arming, the 1.5 s pre-offboard stream, the switch: generous bound, in simulated s
@@ -52,29 +61,29 @@ def run_sitl_offboard(
     common = ["--out", str(out_dir), "--ports", ports, "--speed", repr(speed), "--autopilot", autopilot]
     if config_dir is not None:
         common += ["--config-dir", str(config_dir)]
-    plant_argv = [sys.executable, "-m", "ycable", "plant", scenario, "--vehicle-mode", *common,
+    plant_argv = [*ycable_argv("plant", scenario, "--vehicle-mode", *common),
                   "--duration", repr(mission_s + START_MARGIN_S + PLANT_MARGIN_S),
                   "--com-of-loss-t", repr(com_of_loss_t_s)]  # fmt: skip
     run = SitlRun(out_dir, sitl)
     wall0 = time.perf_counter()
     try:
-        run.children.append(_spawn("plant", plant_argv, out_dir))
+        run.children.append(spawn("plant", plant_argv, out_dir))
         for i in (0, 1):
-            argv = [sys.executable, "-m", "ycable", "offboard", "--instance", str(i),
+            argv = [*ycable_argv("offboard", "--instance", str(i)),
                     "--vehicle", f"udpin:{sitl.hil_host}:{sitl.api_remote_ports[i]}", "--arm",
                     "--gcs", f"udpout:{sitl.hil_host}:{sitl.gcs_port}", "--scenario", scenario, *common]  # fmt: skip
             if duration_s is not None:
                 argv += ["--duration", repr(duration_s)]
             if i == 0:
                 argv.append("--exit-at-end")
-            run.children.append(_spawn(f"offboard{i + 1}", argv, out_dir))
+            run.children.append(spawn(f"offboard{i + 1}", argv, out_dir))
         if on_started is not None:
             on_started(run)
         _watch(run, (mission_s + START_MARGIN_S) / speed + STOP_GRACE_S)
     except BaseException:
-        _stop(run.children)
+        stop_all(run.children)
         raise
-    _stop(run.children)
+    stop_all(run.children)
     return offboard_result(out_dir, cfgs, time.perf_counter() - wall0)
 
 
@@ -85,7 +94,7 @@ def _interrupt(c: Child, timeout_s: float) -> None:
         try:
             c.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
-            _stop([c])
+            stop_all([c])
     c.returncode = c.proc.returncode
 
 
@@ -97,10 +106,10 @@ def _watch(run: SitlRun, mission_wall_s: float) -> None:
         for c in (plant, v2):
             if c.proc.poll() is not None:
                 time.sleep(FAIL_GRACE_S)
-                _stop(run.children)
+                stop_all(run.children)
                 raise SitlError(f"{c.name} exited early (code {c.proc.returncode}); its last stderr lines:\n{c.tail()}")
         if time.monotonic() > deadline:
-            _stop(run.children)
+            stop_all(run.children)
             raise SitlError(f"offboard1 did not finish the mission in {mission_wall_s:.0f} s:\n{v1.tail()}")
         time.sleep(0.05)
     v1.returncode = v1.proc.returncode

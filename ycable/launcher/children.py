@@ -1,0 +1,97 @@
+"""The processes of a run: start each with its log file, pin them to the CPUs, stop them all.
+
+Shared by the launchers (:mod:`ycable.launcher.sitl`, :mod:`ycable.launcher.sitl_offboard`) and the
+tests that start processes. Each child's stdout and stderr go to ``<name>.stderr.log`` in the run
+folder, in a session of its own, so a stop reaches it and its children and nothing is left behind.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+STOP_GRACE_S = 3.0  # SIGTERM -> SIGKILL
+FAIL_GRACE_S = 0.5  # after one process fails, the others get this long to notice and log it
+TAIL_LINES = 12
+
+
+class SitlError(RuntimeError):
+    """A SITL process failed; the message names it and quotes its last stderr lines."""
+
+
+def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """n distinct TCP ports that are free right now (held open together while choosing)."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.bind((host, 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen[bytes]
+    stderr_path: Path
+    returncode: int | None = None
+
+    def tail(self, n: int = TAIL_LINES) -> str:
+        try:
+            lines = self.stderr_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+
+def spawn(name: str, argv: list[str], out_dir: Path) -> Child:
+    err_path = out_dir / f"{name}.stderr.log"
+    err = err_path.open("wb")
+    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=err, stderr=err, start_new_session=True)
+    err.close()
+    return Child(name, proc, err_path)
+
+
+def pin(children: list[Child]) -> None:
+    """Spread the processes over the CPUs: the plant shares CPU 0 with vehicle 1's stack (it is idle
+    while the stacks compute) and vehicle 2's stack gets CPU 1, so the two stacks run in parallel
+    instead of preempting the plant between its two sends. Timing only; results never depend on it."""
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if len(cpus) < 2:
+        return
+    plan = {"plant": cpus[0], "flightstack0": cpus[0], "flightstack1": cpus[1]}
+    for c in children:
+        try:
+            os.sched_setaffinity(c.proc.pid, {plan[c.name]})
+        except OSError:
+            pass
+
+
+def stop_all(children: list[Child]) -> None:
+    """SIGTERM, then SIGKILL after a grace period: no orphans, no ports left bound."""
+    for c in children:
+        if c.proc.poll() is None:
+            c.proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + STOP_GRACE_S
+    for c in children:
+        try:
+            c.proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            c.proc.kill()
+            c.proc.wait()
+        c.returncode = c.proc.returncode
+
+
+def ycable_argv(*args: str) -> list[str]:
+    """The command line of ``ycable ARGS`` run by this interpreter (``python -m ycable``)."""
+    return [sys.executable, "-m", "ycable", *args]
