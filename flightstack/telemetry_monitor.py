@@ -88,11 +88,13 @@ class TelemetryMonitor:
         vel: tuple[float, ...],
         rates: tuple[float, ...],
     ) -> bool:
-        """An ODOMETRY sample: pose in a local NED/FRD frame, velocity in that frame or the body frame."""
+        """An ODOMETRY sample: pose in the local NED frame, velocity in it or in the body frame (FRD).
+
+        MAV_FRAME_LOCAL_FRD is refused: it is earth-fixed but turned by the vehicle's heading at its
+        origin, a turn the message does not carry, so its x, y (and velocity) are not NED.
+        """
         self._arrived(ODOMETRY, rx_s)
-        if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD) or child_frame not in (
-            MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD, MAV_FRAME_BODY_FRD,
-        ):  # fmt: skip
+        if frame != MAV_FRAME_LOCAL_NED or child_frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD):
             self.counts["bad_frame"] += 1
             return False
         if not self._attitude(rx_s, q, rates):

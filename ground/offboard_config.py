@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from ground.config import XI_CHANNELS, Gains, VehicleParams
@@ -43,6 +43,7 @@ class OffboardConfig:
     climb_rate_up_m_s: float = 2.5
     climb_rate_down_m_s: float = 1.5
     ardupilot_hold_mode: int = 5
+    source: str = field(default="", compare=False)  # the file it was loaded from ("" when built in code)
 
     def position_gains(self, gains: Gains) -> Gains:
         """gains.toml's gains for a position loop at ``setpoint_hz``: the loop rates replaced, and each
@@ -54,6 +55,12 @@ class OffboardConfig:
             if gains.epsilon * ch.t_star_s < t_min:
                 channels[name] = replace(ch, t_star_s=t_min / gains.epsilon)
         return replace(gains, channels=channels, position_hz=self.setpoint_hz, attitude_hz=self.setpoint_hz)
+
+    def hover_thrust_origin(self) -> str:
+        """Where ``hover_thrust_for`` takes the hover thrust from, for the log and the ground station."""
+        if self.hover_thrust is None:
+            return "the vehicle model (m_q g / maximum thrust, vehicle.toml)"
+        return f"{self.source or 'the offboard config'} [thrust] hover_thrust"
 
     def hover_thrust_for(self, vehicle: VehicleParams) -> float:
         """The normalized thrust that holds ``m_q g``: configured, or exact for the simulated vehicle."""
@@ -114,6 +121,7 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
         climb_rate_up_m_s=ap.number("climb_rate_up_m_s", gt=0),
         climb_rate_down_m_s=ap.number("climb_rate_down_m_s", gt=0),
         ardupilot_hold_mode=int(hold),
+        source=str(path),
     )
     for t in (root, link, loop, tel, peer, gcs, mode, lim, thr, ap):
         t.done()

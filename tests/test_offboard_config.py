@@ -66,9 +66,15 @@ def test_model_hover_thrust_from_vehicle_toml() -> None:
 
 
 def test_configured_hover_thrust(tmp_path: Path) -> None:
-    cfg = load_offboard(variant(tmp_path, "hover_thrust", "0.35"))
+    path = variant(tmp_path, "hover_thrust", "0.35")
+    cfg = load_offboard(path)
     assert cfg.hover_thrust == 0.35
     assert cfg.hover_thrust_for(load_vehicle()) == 0.35
+    assert cfg.hover_thrust_origin() == f"{path} [thrust] hover_thrust"  # the file it came from, not the repo's
+
+
+def test_model_hover_thrust_is_credited_to_the_vehicle_model() -> None:
+    assert "vehicle model" in load_offboard().hover_thrust_origin()
 
 
 def test_repo_config_fits_the_controller() -> None:

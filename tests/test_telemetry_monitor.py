@@ -305,10 +305,9 @@ def test_odometry_body_velocity_rotated_into_ned(euler_deg, v_body, v_ned) -> No
         np.testing.assert_allclose(mon.euler_rad, euler, atol=1e-9)
 
 
-@pytest.mark.parametrize("child", [MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD])
-def test_odometry_local_velocity_unchanged(child: int) -> None:
+def test_odometry_local_ned_velocity_unchanged() -> None:
     mon = monitor()
-    assert odometry(mon, 0.0, child, (0.0, 0.0, math.pi / 2), (1.0, 2.0, 0.5))
+    assert odometry(mon, 0.0, MAV_FRAME_LOCAL_NED, (0.0, 0.0, math.pi / 2), (1.0, 2.0, 0.5))
     np.testing.assert_array_equal(mon.vel_ned_m_s, [1.0, 2.0, 0.5])
 
 
@@ -328,6 +327,11 @@ def test_odometry_feeds_staleness_and_its_own_rate() -> None:
         (0, MAV_FRAME_LOCAL_NED),  # MAV_FRAME_GLOBAL
         (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED),
         (MAV_FRAME_LOCAL_NED, 0),
+        # LOCAL_FRD is earth-fixed but turned by the vehicle's heading at its origin: not NED, and the
+        # turn is not in the message, so neither a pose nor a velocity in it can be used
+        (MAV_FRAME_LOCAL_FRD, MAV_FRAME_BODY_FRD),
+        (MAV_FRAME_LOCAL_FRD, MAV_FRAME_LOCAL_NED),
+        (MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD),
     ],
 )
 def test_odometry_bad_frames_rejected(frame: int, child: int) -> None:

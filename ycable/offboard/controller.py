@@ -85,15 +85,15 @@ class VehicleController:
         meaning = THRUST_PX4 if opts.autopilot == "px4" else ocfg.ardupilot_thrust_meaning
         limits = SetpointLimits.from_config(ocfg, cfgs.vehicle, meaning)
         self.settings = LiveSettings(limits, ocfg, arm_requested=opts.arm)
-        origin = "configs/offboard.toml" if ocfg.hover_thrust is not None else "the vehicle model (vehicle.toml)"
-        log.info("vehicle %d: hover thrust %.3f from %s, thrust meaning %s", vid, limits.hover_thrust, origin,
-                 meaning)  # fmt: skip
+        log.info("vehicle %d: hover thrust %.3f from %s, thrust meaning %s", vid, limits.hover_thrust,
+                 ocfg.hover_thrust_origin(), meaning)  # fmt: skip
         self.kz = gains.channels["z"].kp / gains.channels["z"].kd  # climb-rate meaning: first-order z loop
         o = ocfg
         self.tel = TelemetryMonitor(dict(o.stream_rates_hz), o.stale_timeout_s, o.rate_window_s,
                                     o.min_rate_fraction, o.max_position_jump_m, o.max_bad_samples)  # fmt: skip
         self.sup = OffboardSupervisor(ocfg.pre_offboard_stream_s, ocfg.mode_retry_s, ocfg.mode_attempts)
         self.recorder = Recorder(out_dir, vid)
+        self.sp = AttitudeSetpoint()  # filled in place by attitude_setpoint() each tick, shown to the GCS
         self.ap: AutopilotLink | None = None
         self.gcs: GcsHooks | None = None
         self.zenoh = ZenohPeerLink(vid, zenoh_config(cfgs, vid, lockstep=False))
@@ -107,7 +107,7 @@ class VehicleController:
                                     out_dir / f"offboard{vid}_vehicle.tlog", self._event, self._on_autopilot_text,
                                     self._on_release_ack)  # fmt: skip
             if opts.gcs_url is not None:
-                self.gcs = GcsHooks(vid, opts.gcs_url, self.fs, self.settings, cfgs.sitl.system_ids[opts.instance],
+                self.gcs = GcsHooks(vid, opts.gcs_url, self.fs, self.sp, self.settings, sysid,
                                     dict(cfgs.sitl.gcs_streams_hz), self._release_payload,
                                     out_dir / f"offboard{vid}_gcs.tlog")  # fmt: skip
         except BaseException:
@@ -119,7 +119,6 @@ class VehicleController:
         self._release_s = cfgs.scenario.release_s if self.mission is not None else None
         self.meas = Measurements()
         self.have_meas = False
-        self.sp = AttitudeSetpoint()
         self.inp = Inputs()
         self.counts = dict.fromkeys(
             ("setpoints", "fallback_setpoints", "tilt_limited", "thrust_limited", "refused_setpoints"), 0

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as M
 
-from flightstack.attitude_setpoint import SetpointLimits
+from flightstack.attitude_setpoint import AttitudeSetpoint, SetpointLimits
 from flightstack.telemetry_view import StackTelemetry
 from flightstack.vehicle import FlightStack, Measurements
 from ground.offboard_config import OffboardConfig
@@ -110,6 +110,20 @@ def offboard_specs(settings: LiveSettings) -> list[tuple[ParamSpec, Getter, Sett
     return out
 
 
+class OffboardTelemetry(StackTelemetry):
+    """The flight stack's view, but the attitude target a ground station sees is the SET_ATTITUDE_TARGET
+    the controller sent its autopilot (the offboard path runs no attitude loop of its own, so the stack's
+    filtered attitude reference is never written)."""
+
+    def __init__(self, fs: FlightStack, sent: AttitudeSetpoint) -> None:
+        super().__init__(fs)
+        self.sent = sent
+
+    def attitude_target(self) -> tuple[float, float, float, float]:
+        sp = self.sent
+        return float(sp.roll_rad), float(sp.pitch_rad), float(sp.yaw_rad), float(sp.thrust)
+
+
 class GcsHooks:
     """Vehicle ``vehicle_id``'s ground-station link and what it may do (module docstring)."""
 
@@ -118,6 +132,7 @@ class GcsHooks:
         vehicle_id: int,
         url: str,
         fs: FlightStack,
+        sent: AttitudeSetpoint,
         settings: LiveSettings,
         sysid: int,
         rates_hz: dict[str, float],
@@ -132,7 +147,7 @@ class GcsHooks:
             self.params.bind_form_l(lambda: float(fs.formation_size[0]))
         self.last_seen_s: float | None = None
         host, port = parse_udpout(url)
-        self.link = GcsLink(StackTelemetry(fs), self.params, sysid, settings.ocfg.component_id,
+        self.link = GcsLink(OffboardTelemetry(fs, sent), self.params, sysid, settings.ocfg.component_id,
                             gcs_addr=(host, port), bind=("0.0.0.0", 0), on_command=self._on_command,
                             on_release=release, in_air=lambda: True, armed=False, rates_hz=rates_hz,
                             tlog=TlogWriter(tlog_path), tlog_epoch_us=EPOCH_US)  # fmt: skip

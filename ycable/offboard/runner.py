@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import time
 
-from flightstack.offboard_supervisor import Phase
+from flightstack.offboard_supervisor import CMD_HOLD, Phase
 from ground.offboard_config import OffboardConfig
 from ycable.offboard.controller import OffboardError, VehicleController
 
@@ -64,6 +64,12 @@ def run_controllers(
                 for c in controllers:
                     if c.sup.phase == Phase.ENGAGED and -delay > c.max_tick_late_wall_s:
                         c.max_tick_late_wall_s, c.max_tick_late_at_s = -delay, now_s
+        except OffboardError:
+            raise  # nothing to fly (no autopilot, the wrong one): nothing was engaged
+        except Exception:
+            log.exception("unexpected error in the control loop: handing the vehicles back to their hold")
+            emergency_hold(controllers, ocfg)
+            return 1
         except (KeyboardInterrupt, SystemExit):
             if stopping_since is not None:
                 code = 1
@@ -73,3 +79,38 @@ def run_controllers(
                 c.settings.stop("stopped (Ctrl-C / SIGTERM)")
             log.warning("stopping: handing the vehicles back to their hold")
     return code
+
+
+def emergency_hold(controllers: list[VehicleController], ocfg: OffboardConfig) -> None:
+    """After a failure of the loop itself: no more setpoints, and each autopilot still following them
+    is asked for its own hold (``mode_attempts`` times, every ``mode_retry_s``) until its HEARTBEAT shows
+    it left OFFBOARD. Only the links are used, not the (possibly broken) tick; whatever does not
+    answer is left to the autopilot's own offboard-loss failsafe (COM_OF_LOSS_T), which the stopped
+    stream triggers anyway."""
+    t0 = time.monotonic()
+    for _ in range(ocfg.mode_attempts):
+        pending = []
+        for c in controllers:
+            link = c.link
+            try:
+                link.drain(time.monotonic() - t0)
+                if link.target is not None and link.offboard:
+                    link.send_command(CMD_HOLD)
+                    pending.append(c)
+            except Exception:
+                log.exception("vehicle %d: cannot ask for the hold", c.vehicle_id)
+        if not pending:
+            return
+        deadline = time.monotonic() + ocfg.mode_retry_s
+        while time.monotonic() < deadline and any(c.link.offboard for c in pending):
+            time.sleep(0.01)
+            for c in pending:
+                try:
+                    c.link.drain(time.monotonic() - t0)
+                except Exception:
+                    log.exception("vehicle %d: link failed while handing back", c.vehicle_id)
+        if not any(c.link.offboard for c in pending):
+            for c in pending:
+                log.warning("vehicle %d: the autopilot holds (%s)", c.vehicle_id, c.link.mode_name)
+            return
+    log.error("hold not confirmed: the autopilots' offboard-loss failsafe remains")

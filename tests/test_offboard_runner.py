@@ -1,0 +1,61 @@
+"""The offboard loop on the wall clock, in process against the plant in vehicle mode (a real process):
+a failure of the loop itself still leaves both autopilots in their own hold."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+from processes import stop, vehicle_mode_plant
+
+from flightstack.offboard_supervisor import Phase
+from ground.offboard_config import load_offboard
+from ground.runconfig import load_run_configs
+from ycable.offboard.controller import VehicleController, VehicleOptions
+from ycable.offboard.runner import run_controllers
+
+pytestmark = pytest.mark.processes  # the plant in vehicle mode as a real process; the controllers in this one
+HOST = "127.0.0.1"
+COM_OF_LOSS_T_S = 30.0  # longer than the test: a hold the vehicles report can only be the one we asked for
+ENGAGED_TICKS_BEFORE_FAILURE = 50  # half a second of formation flight at 100 Hz
+STOP_AFTER_S = 60.0  # the loop's own bound if the injected failure never came (a generous start-up allowance)
+
+
+def test_an_unexpected_error_in_the_loop_hands_both_vehicles_back_to_hold(tmp_path: Path) -> None:
+    with vehicle_mode_plant(tmp_path, COM_OF_LOSS_T_S) as plant:
+        cfgs = load_run_configs("scenario1")
+        cfgs = replace(cfgs, sitl=cfgs.sitl.with_all_ports(plant.ports))
+        ocfg = load_offboard()
+        out = tmp_path / "offboard"
+        out.mkdir()
+        controllers = [
+            VehicleController(
+                VehicleOptions(i, f"udpin:{HOST}:{cfgs.sitl.api_remote_ports[i]}", arm=True), cfgs, ocfg, out
+            )  # fmt: skip
+            for i in (0, 1)
+        ]
+        engaged_ticks = [0]
+        tick = controllers[0].tick
+
+        def failing_tick(now_s: float, peer_age_scale: float = 1.0) -> None:
+            tick(now_s, peer_age_scale)
+            if controllers[0].sup.phase == Phase.ENGAGED and controllers[1].sup.phase == Phase.ENGAGED:
+                engaged_ticks[0] += 1
+                if engaged_ticks[0] == ENGAGED_TICKS_BEFORE_FAILURE:
+                    raise RuntimeError("injected failure in the control loop")
+
+        controllers[0].tick = failing_tick  # type: ignore[method-assign]
+        try:
+            assert run_controllers(controllers, ocfg, stop_after_s=STOP_AFTER_S) == 1
+            assert engaged_ticks[0] == ENGAGED_TICKS_BEFORE_FAILURE, plant.log()
+            for c in controllers:  # what each autopilot's HEARTBEAT said last
+                assert c.link.mode_name == "AUTO.LOITER", (c.vehicle_id, c.link.mode_name)
+        finally:
+            for c in controllers:
+                c.finish()
+        assert stop(plant.proc) == 0, plant.log()
+    stats = json.loads((plant.out / "plant_stats.json").read_text())
+    for v in stats["vehicles"]:
+        assert v["mode"] == "AUTO.LOITER" and v["offboard_losses"] == 0, v
