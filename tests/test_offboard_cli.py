@@ -1,24 +1,32 @@
-"""`ycable offboard` refuses what it cannot fly: a bad config, no autopilot, the wrong autopilot (real processes)."""
+"""`ycable offboard` as a real process: it refuses what it cannot fly (a bad config, no autopilot, the wrong
+autopilot), flies both vehicles from one process, and leaves its records even when killed outright."""
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
-from processes import stop
+from processes import stop, vehicle_mode_plant
 
+from flightstack.offboard_supervisor import Phase
 from ground.config_file import CONFIG_DIR
+from ground.offboard_config import load_offboard
 from ground.sitl_config import load_sitl
 from ycable.launcher.children import free_ports
+from ycable.offboard.recorder import PHASES, load_rows
 
 pytestmark = pytest.mark.processes  # ycable offboard as a real process
 
 REPO = Path(__file__).resolve().parents[1]
 HOST = "127.0.0.1"
+ENGAGE_TIMEOUT_S = 30.0  # arming, 1.5 s of stream, the switch: a few seconds here, generous for a loaded host
+ENGAGED_S = 2.0  # formation flight before the kill
 
 
 def offboard(tmp_path: Path, *args: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
@@ -96,3 +104,39 @@ def test_one_process_flies_both_vehicles(tmp_path: Path) -> None:
         assert err.count("the autopilot holds") == 2
     finally:
         stop(plant)
+
+
+def test_a_controller_killed_outright_leaves_its_rows_and_stats(tmp_path: Path) -> None:
+    """SIGKILL gives no chance to write anything at the end: rows and stats must already be on disk."""
+    with vehicle_mode_plant(tmp_path, com_of_loss_t_s=1.0) as plant:
+        ports = ",".join(map(str, plant.ports))
+        sitl = load_sitl().with_all_ports(plant.ports)
+        out = tmp_path / "out"
+        argv = [sys.executable, "-m", "ycable", "offboard", "--arm", "--ports", ports, "--out", str(out),
+                "--instance", "0", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[0]}",
+                "--instance", "1", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[1]}"]  # fmt: skip
+        with (tmp_path / "offboard.stderr.log").open("wb") as err:
+            proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+        try:
+            stats_file = out / "offboard1_stats.json"
+            deadline = time.monotonic() + ENGAGE_TIMEOUT_S
+            while time.monotonic() < deadline:  # the 1 s checkpoints say when the formation flies
+                if stats_file.exists() and json.loads(stats_file.read_text())["phase"] == Phase.ENGAGED.value:
+                    break
+                time.sleep(0.1)
+            else:
+                raise AssertionError((tmp_path / "offboard.stderr.log").read_text()[-3000:])
+            time.sleep(ENGAGED_S)
+            proc.kill()
+            proc.wait(10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    for vid in (1, 2):
+        rows = load_rows(out, vid)
+        engaged = rows[rows[:, 3] == PHASES.index(Phase.ENGAGED)]
+        # at 100 Hz, ENGAGED_S of flight minus what the last unflushed chunk and a checkpoint period hold
+        assert len(engaged) >= (ENGAGED_S - 0.5) * load_offboard().setpoint_hz, (vid, len(engaged))
+        assert np.isfinite(engaged[:, 4:8]).all()  # the setpoints of those ticks, whole
+        stats = json.loads((out / f"offboard{vid}_stats.json").read_text())
+        assert stats["phase"] == Phase.ENGAGED.value and stats["setpoints"] > 0

@@ -17,7 +17,7 @@ import numpy as np
 from flightstack.offboard_supervisor import Phase
 from ground.runconfig import RunConfigs
 from ycable.launcher.sitl import run_info
-from ycable.offboard.recorder import PHASES, ROW
+from ycable.offboard.recorder import PHASES, ROW, load_rows
 from ycable.outputs.result import RunResult, build_result
 
 ENGAGED = PHASES.index(Phase.ENGAGED)
@@ -35,7 +35,7 @@ def _mission_window(lead: np.ndarray) -> tuple[float, float]:
 
 def offboard_result(out: Path, cfgs: RunConfigs, wall_s: float) -> RunResult:
     plant_rows = np.load(out / "plant_rows.npy")
-    ctl = [np.load(out / f"offboard{i}_rows.npy") for i in (1, 2)]
+    ctl = [load_rows(out, i) for i in (1, 2)]
     pstats = json.loads((out / "plant_stats.json").read_text())
     vstats = [json.loads((out / f"offboard{i}_stats.json").read_text()) for i in (1, 2)]
     t0, t1 = _mission_window(ctl[0])

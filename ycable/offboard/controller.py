@@ -46,6 +46,7 @@ from ycable.offboard.recorder import Recorder
 from zenoh_link.peer_link import ZenohPeerLink, zenoh_config
 
 log = logging.getLogger("offboard")
+CHECKPOINT_PERIOD_S = 1.0  # how often the stats file is rewritten (controller seconds)
 LEVELS = {"info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
 
 
@@ -127,6 +128,7 @@ class VehicleController:
         # calls, which load the compiled laws, are not counted), and when (controller time)
         self.max_tick_late_wall_s = 0.0
         self.max_tick_late_at_s = 0.0
+        self._next_checkpoint_s = 0.0
 
     @property
     def link(self) -> AutopilotLink:
@@ -159,6 +161,9 @@ class VehicleController:
             self.gcs.service(now_s, link.armed, self.meas if self.have_meas else None)
         mission_s = self.mission.mission_time(now_s) if self.mission is not None else math.nan
         self.recorder.row(self.tel.pos_boot_s, now_s, mission_s, self.sup.phase, self.sp, self.fs)
+        if now_s >= self._next_checkpoint_s:  # a controller killed outright still leaves its stats
+            self._next_checkpoint_s = now_s + CHECKPOINT_PERIOD_S
+            self.recorder.checkpoint(self.stats())
 
     def _inputs(self, now_s: float, ok: bool, problem: str, peer_age_scale: float) -> Inputs:
         """The supervisor's inputs of this tick."""
@@ -257,10 +262,10 @@ class VehicleController:
             self.gcs.event(level, text)
 
     # --- the end ------------------------------------------------------------------------------------
-    def finish(self) -> dict[str, object]:
-        """Write rows and stats; close everything."""
+    def stats(self) -> dict[str, object]:
+        """What ``offboard<N>_stats.json`` holds: the hand-back, the counters, the links' figures."""
         link = self.link
-        stats: dict[str, object] = {
+        return {
             "vehicle_id": self.vehicle_id,
             "autopilot": self.dialect.name,
             "target": link.target,
@@ -280,11 +285,16 @@ class VehicleController:
             **self.counts,
             **link.counts,
         }
+
+    def finish(self) -> dict[str, object]:
+        """Write rows and stats; close everything."""
+        stats = self.stats()
         self.recorder.save(stats)
         self.close()
         return stats
 
     def close(self) -> None:
+        self.recorder.close()
         if self.ap is not None:
             self.ap.close()
         if self.gcs is not None:
