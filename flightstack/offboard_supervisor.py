@@ -11,7 +11,9 @@ Phases::
     SWITCHING --autopilot in OFFBOARD--> ENGAGED
     any phase from SWITCHING on --trip--> HANDED_BACK   (terminal: restart the process to fly again)
 
-* Healthy = own telemetry fresh and at rate, and a fresh peer packet whose sender reports the same.
+* Healthy = own telemetry fresh and at rate, the autopilot's safety parameters read and acceptable
+  (:mod:`flightstack.autopilot_checks`), and a fresh peer packet whose sender reports the same
+  (STATUS_READY).
 * STREAMING sends setpoints (PX4 wants > 2 Hz for > 1 s before OFFBOARD) and, only when arming was
   requested (``--arm`` or a ground station's ARM), arms; without a request it waits for the pilot.
 * A trip (stale or bad telemetry, lost peer, the peer handing back or dropping out of the formation,
@@ -27,7 +29,7 @@ import logging
 from dataclasses import dataclass, field
 from enum import Enum
 
-from ground.peer_packet import STATUS_ARMED, STATUS_ENGAGED, STATUS_HANDED_BACK, STATUS_TELEMETRY_OK
+from ground.peer_packet import STATUS_ARMED, STATUS_ENGAGED, STATUS_HANDED_BACK, STATUS_READY
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +61,7 @@ class Inputs:
     autopilot_offboard: bool = False
     arm_requested: bool = False
     stop_requested: str = ""  # non-empty: hand back with this reason (Ctrl-C, mission end)
+    autopilot_problem: str = ""  # non-empty: the autopilot's safety parameters are unread or unsafe
 
 
 @dataclass
@@ -128,14 +131,16 @@ class OffboardSupervisor:
         """The reason this vehicle must not (keep) fly(ing) its formation, or ''."""
         if inp.stop_requested:
             return inp.stop_requested
+        if inp.autopilot_problem:
+            return f"autopilot: {inp.autopilot_problem}"
         if not inp.telemetry_ok:
             return f"telemetry: {inp.telemetry_problem}"
         if not inp.peer_fresh:
             return "peer lost"
         if inp.peer_status & STATUS_HANDED_BACK:
             return "peer handed its vehicle back"
-        if not inp.peer_status & STATUS_TELEMETRY_OK:
-            return "peer telemetry unhealthy"
+        if not inp.peer_status & STATUS_READY:
+            return "peer not ready"
         if self.peer_was_engaged and not inp.peer_status & STATUS_ENGAGED:
             return "peer left the formation"
         if inp.gcs_lost:
@@ -230,7 +235,7 @@ class OffboardSupervisor:
             act.messages.append(("info", text))
 
     def _status(self, inp: Inputs) -> int:
-        s = STATUS_TELEMETRY_OK if inp.telemetry_ok else 0
+        s = STATUS_READY if inp.telemetry_ok and not inp.autopilot_problem else 0
         if inp.autopilot_armed:
             s |= STATUS_ARMED
         if self.phase == Phase.ENGAGED:

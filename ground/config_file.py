@@ -110,6 +110,13 @@ class Table:
             out.append(float(v))
         return tuple(out)
 
+    def numbers(self, name: str) -> tuple[float, ...]:
+        """A non-empty list of finite numbers, of any length."""
+        value = self.raw(name)
+        if not isinstance(value, list) or not value:
+            raise self.error(name, f"must be a non-empty list of numbers, got {value!r}")
+        return self.vector(name, len(value))
+
     def points(self, name: str) -> tuple[tuple[float, float], ...]:
         value = self.raw(name, REQUIRED)
         if not isinstance(value, list) or len(value) < 2:

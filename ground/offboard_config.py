@@ -43,6 +43,11 @@ class OffboardConfig:
     climb_rate_up_m_s: float = 2.5
     climb_rate_down_m_s: float = 1.5
     ardupilot_hold_mode: int = 5
+    params_read_timeout_s: float = 5.0
+    px4_offboard_loss_max_s: float = 1.0
+    px4_loss_actions: tuple[int, ...] = (0, 5)
+    ardupilot_guid_timeout_max_s: float = 3.0
+    hover_thrust_tolerance: float = 0.08
     source: str = field(default="", compare=False)  # the file it was loaded from ("" when built in code)
 
     def position_gains(self, gains: Gains) -> Gains:
@@ -82,6 +87,10 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
     link, tel, peer, gcs = root.table("link"), root.table("telemetry"), root.table("peer"), root.table("gcs")
     loop = root.table("position_loop")
     mode, lim, thr, ap = root.table("mode"), root.table("limits"), root.table("thrust"), root.table("ardupilot")
+    chk = root.table("autopilot_checks")
+    actions = chk.numbers("px4_loss_actions")
+    if any(a != int(a) or not 0 <= a <= 255 for a in actions):
+        raise chk.error("px4_loss_actions", f"must be a non-empty list of COM_OBL_RC_ACT values, got {actions!r}")
     rates = tuple((name, tel.number(name, gt=0, le=1000)) for name in TELEMETRY_STREAMS)
     hover_raw = thr.raw("hover_thrust", "model")
     if hover_raw == "model":
@@ -121,9 +130,14 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
         climb_rate_up_m_s=ap.number("climb_rate_up_m_s", gt=0),
         climb_rate_down_m_s=ap.number("climb_rate_down_m_s", gt=0),
         ardupilot_hold_mode=int(hold),
+        params_read_timeout_s=chk.number("read_timeout_s", gt=0, le=60),
+        px4_offboard_loss_max_s=chk.number("px4_offboard_loss_max_s", gt=0, le=60),
+        px4_loss_actions=tuple(int(a) for a in actions),
+        ardupilot_guid_timeout_max_s=chk.number("ardupilot_guid_timeout_max_s", gt=0, le=60),
+        hover_thrust_tolerance=chk.number("hover_thrust_tolerance", gt=0, lt=1),
         source=str(path),
     )
-    for t in (root, link, loop, tel, peer, gcs, mode, lim, thr, ap):
+    for t in (root, link, loop, tel, peer, gcs, mode, lim, thr, ap, chk):
         t.done()
     if cfg.thrust_min >= cfg.thrust_max:
         raise ConfigError(path, "limits.MPC_THR_MIN", f"must be below MPC_THR_MAX ({cfg.thrust_max:g})")

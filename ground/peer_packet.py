@@ -14,7 +14,7 @@ import numpy as np
 from ground.numerics import all_finite
 
 # PeerPacket.status bits: what an offboard controller (``ycable offboard``) tells its peer
-STATUS_TELEMETRY_OK = 1  # its vehicle's telemetry is fresh and at rate
+STATUS_READY = 1  # its vehicle is ready: telemetry fresh and at rate, the autopilot's safety parameters checked
 STATUS_ARMED = 2  # its vehicle reports armed
 STATUS_ENGAGED = 4  # its vehicle is in OFFBOARD (GUIDED_NOGPS) following this controller
 STATUS_HANDED_BACK = 8  # it gave its vehicle back to the autopilot's hold: the formation must stop

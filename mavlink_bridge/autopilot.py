@@ -14,6 +14,7 @@ ArduPilot rejects a quaternion that is not unit to 1e-3, so the quaternion is no
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -59,6 +60,16 @@ class Dialect:
             return CUSTOM_MODE_ENABLED, float(PX4_MAIN_MODE_AUTO), float(PX4_AUTO_SUB_MODE_LOITER)
         return CUSTOM_MODE_ENABLED, float(self.hold_mode), 0.0
 
+    @property
+    def params_bytewise(self) -> bool:
+        """PX4 sends an INT32 parameter's bits in PARAM_VALUE's float (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_
+        BYTEWISE); ArduPilot sends the number itself (PARAM_ENCODE_C_CAST)."""
+        return self.name == "px4"
+
+    def param_value(self, value: float, param_type: int) -> float:
+        """The number a PARAM_VALUE holds, decoded the way this autopilot encodes it."""
+        return decode_param_value(value, param_type, self.params_bytewise)
+
     def is_offboard(self, custom_mode: int) -> bool:
         if self.name == "px4":
             return px4_main_sub(custom_mode)[0] == PX4_MAIN_MODE_OFFBOARD
@@ -96,3 +107,35 @@ def gripper_release(target_system: int, target_component: int) -> mavlink.MAVLin
     """MAV_CMD_DO_GRIPPER release: the autopilot's gripper output opens the Y cable's hook."""
     params = (GRIPPER_INSTANCE, float(mavlink.GRIPPER_ACTION_RELEASE))
     return command_long(target_system, target_component, mavlink.MAV_CMD_DO_GRIPPER, params)
+
+
+INT_PARAM_FORMATS = {
+    mavlink.MAV_PARAM_TYPE_UINT8: "<B", mavlink.MAV_PARAM_TYPE_INT8: "<b",
+    mavlink.MAV_PARAM_TYPE_UINT16: "<H", mavlink.MAV_PARAM_TYPE_INT16: "<h",
+    mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i",
+}  # fmt: skip
+
+
+def decode_param_value(value: float, param_type: int, bytewise: bool) -> float:
+    """PARAM_VALUE.param_value as a number: an integer type's bytes are in the float when ``bytewise``."""
+    fmt = INT_PARAM_FORMATS.get(param_type)
+    if fmt is None or not bytewise:
+        return float(value)
+    raw = struct.pack("<f", value)
+    return float(struct.unpack(fmt, raw[: struct.calcsize(fmt)])[0])
+
+
+def encode_param_value(value: float, param_type: int, bytewise: bool) -> float:
+    """The float to put in PARAM_VALUE.param_value for ``value`` (the inverse of ``decode_param_value``)."""
+    fmt = INT_PARAM_FORMATS.get(param_type)
+    if fmt is None or not bytewise:
+        return float(value)
+    raw = struct.pack(fmt, int(value)).ljust(4, b"\x00")
+    return struct.unpack("<f", raw)[0]
+
+
+def param_request_read(
+    target_system: int, target_component: int, name: str
+) -> mavlink.MAVLink_param_request_read_message:
+    """PARAM_REQUEST_READ of ``name`` (index -1: by id)."""
+    return mavlink.MAVLink_param_request_read_message(target_system, target_component, name.encode("ascii"), -1)

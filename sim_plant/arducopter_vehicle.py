@@ -47,6 +47,7 @@ class ArduCopterVehicle(Px4Vehicle):
     """A Px4Vehicle with ArduCopter's modes, setpoint rules and thrust meanings (module docstring)."""
 
     AUTOPILOT = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    PARAMS_BYTEWISE = False  # ArduPilot sends the number itself (C cast)
     BOOT_MODE = LOITER
     OFFBOARD_MODE = GUIDED_NOGPS
     HOLD_MODES = (LOITER, BRAKE)
@@ -62,6 +63,14 @@ class ArduCopterVehicle(Px4Vehicle):
         self.climb_down_m_s = climb_down_m_s
         self.z_target_m = 0.0  # the vertical loop's altitude target in the climb-rate meaning
         self.guid_timeouts = 0
+
+    def autopilot_params(self) -> dict[str, tuple[float, int]]:
+        """ArduCopter's: GUID_TIMEOUT, GUID_OPTIONS (this vehicle's) and MOT_THST_HOVER (its hover thrust)."""
+        hover = self.ctl.mass * self.ctl.g / self.ctl.max_thrust_n
+        real32 = mavlink.MAV_PARAM_TYPE_REAL32
+        return {"GUID_TIMEOUT": (GUID_TIMEOUT_S, real32),
+                "GUID_OPTIONS": (float(self.guid_options), mavlink.MAV_PARAM_TYPE_INT32),
+                "MOT_THST_HOVER": (hover, real32)}  # fmt: skip
 
     @property
     def thrust_is_thrust(self) -> bool:

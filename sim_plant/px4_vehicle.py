@@ -64,6 +64,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from ground.config import Gains, VehicleParams
 from ground.kinematics import euler_from_quat, quat_from_euler
+from mavlink_bridge.autopilot import encode_param_value
 from mavlink_bridge.modes import (
     PX4_AUTO_SUB_MODE_LOITER,
     PX4_CUSTOM_MODE_HOLD,
@@ -129,6 +130,7 @@ class Px4Vehicle(ServerOwner):
     """
 
     AUTOPILOT = mavlink.MAV_AUTOPILOT_PX4
+    PARAMS_BYTEWISE = True  # PX4 puts an INT32 parameter's bits in PARAM_VALUE's float
     BOOT_MODE = CUSTOM_MODE_POSCTL
     OFFBOARD_MODE = CUSTOM_MODE_OFFBOARD  # the mode that follows SET_ATTITUDE_TARGET
     HOLD_MODES: tuple[int, ...] = HOLD_MODES
@@ -175,6 +177,7 @@ class Px4Vehicle(ServerOwner):
         srv.commands.on(mavlink.MAV_CMD_DO_SET_MODE, lambda p, a: self._cmd_set_mode(p))
         srv.commands.on(mavlink.MAV_CMD_DO_GRIPPER, lambda p, a: self._cmd_gripper(p))
         srv.handlers["SET_ATTITUDE_TARGET"] = lambda m, a: self._on_set_attitude_target(m)
+        srv.handlers["PARAM_REQUEST_READ"] = self._on_param_request_read
 
         # --- commander state ---
         self.now_s = 0.0
@@ -337,6 +340,31 @@ class Px4Vehicle(ServerOwner):
     def _offboard_force_n(self) -> float:
         """Collective thrust [N] in the offboard mode: PX4's thrust is normalized 0..1 of the maximum."""
         return self.sp_thrust * self.ctl.max_thrust_n
+
+    def autopilot_params(self) -> dict[str, tuple[float, int]]:
+        """The autopilot's own parameters an offboard controller reads back (flightstack.autopilot_checks),
+        with their MAVLink types. PX4's: the offboard-loss timeout it flies by, Hold as the loss action
+        (what ``_check_offboard_loss`` does), and its hover thrust (this vehicle's, as a tuned PX4 reports)."""
+        hover = self.ctl.mass * self.ctl.g / self.ctl.max_thrust_n
+        real32, int32 = mavlink.MAV_PARAM_TYPE_REAL32, mavlink.MAV_PARAM_TYPE_INT32
+        return {"COM_OF_LOSS_T": (self.com_of_loss_t_s, real32), "COM_OBL_RC_ACT": (5.0, int32),
+                "MPC_THR_HOVER": (hover, real32)}  # fmt: skip
+
+    def _on_param_request_read(self, m: mavlink.MAVLink_message, addr: Address) -> None:
+        """PARAM_REQUEST_READ of one of ``autopilot_params``, by id (index -1) or index; others are ignored."""
+        if not self.server.for_us(m.target_system, m.target_component):
+            return
+        params = self.autopilot_params()
+        names = list(params)
+        index = int(m.param_index)
+        name = str(m.param_id).split("\x00", 1)[0] if index < 0 else (names[index] if index < len(names) else "")
+        if name not in params:
+            self.stats["ignored_messages"] += 1
+            return
+        value, kind = params[name]
+        encoded = encode_param_value(value, kind, self.PARAMS_BYTEWISE)
+        self.server.send(mavlink.MAVLink_param_value_message(name.encode("ascii"), encoded, kind, len(names),
+                                                             names.index(name)), addr)  # fmt: skip
 
     # --- telemetry --------------------------------------------------------------------------------------
     def _local_position(self) -> mavlink.MAVLink_local_position_ned_message:

@@ -126,3 +126,14 @@ def test_guid_timeout_levels_and_holds_altitude_in_mode(rig: Rig) -> None:
     assert abs(rig.plant.euler(0)[0]) < 0.01  # ... levels out
     vel = np.zeros(3)
     assert abs(rig.plant.vel_ned(0, vel)[2]) < 0.05  # ... and holds its altitude
+
+
+def test_the_guided_parameters_are_answered_as_ardupilot_encodes_them(thrust_rig: Rig) -> None:
+    c = thrust_rig.clients[0]
+    for name in ("GUID_TIMEOUT", "GUID_OPTIONS", "MOT_THST_HOVER"):
+        c.send(mavlink.MAVLink_param_request_read_message(1, 1, name.encode(), -1))
+    thrust_rig.service_only()
+    got = {str(m.param_id): m.param_value for m in c.of_type("PARAM_VALUE")}
+    assert got["GUID_TIMEOUT"] == pytest.approx(3.0)
+    assert got["GUID_OPTIONS"] == GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST  # the number itself (C cast), not its bits
+    assert 0.05 < got["MOT_THST_HOVER"] < 0.95

@@ -140,3 +140,35 @@ def test_a_controller_killed_outright_leaves_its_rows_and_stats(tmp_path: Path) 
         assert np.isfinite(engaged[:, 4:8]).all()  # the setpoints of those ticks, whole
         stats = json.loads((out / f"offboard{vid}_stats.json").read_text())
         assert stats["phase"] == Phase.ENGAGED.value and stats["setpoints"] > 0
+
+
+def test_an_autopilot_whose_offboard_loss_timeout_is_too_long_is_not_flown(tmp_path: Path) -> None:
+    """COM_OF_LOSS_T read back at connect (PARAM_REQUEST_READ): 5 s is refused, nothing is armed."""
+    with vehicle_mode_plant(tmp_path, com_of_loss_t_s=5.0) as plant:
+        sitl = load_sitl().with_all_ports(plant.ports)
+        out = tmp_path / "out"
+        argv = [sys.executable, "-m", "ycable", "offboard", "--arm", "--ports", ",".join(map(str, plant.ports)),
+                "--out", str(out), "--instance", "0", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[0]}",
+                "--instance", "1", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[1]}"]  # fmt: skip
+        log_path = tmp_path / "offboard.stderr.log"
+        with log_path.open("wb") as err:
+            proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+        try:
+            deadline = time.monotonic() + ENGAGE_TIMEOUT_S
+            refusal = "refusing to fly this vehicle: COM_OF_LOSS_T 5 s above 1 s"
+            while time.monotonic() < deadline and log_path.read_text().count(refusal) < 2:
+                time.sleep(0.1)
+            time.sleep(2.0)  # past the pre-offboard stream: a controller that ignored the verdict would arm now
+            assert stop(proc) == 0, log_path.read_text()[-3000:]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        log = log_path.read_text()
+        assert log.count(refusal) == 2, log[-3000:]  # both vehicles
+        assert "-> arm" not in log and "streaming setpoints" not in log
+        assert stop(plant.proc) == 0
+    stats = json.loads((plant.out / "plant_stats.json").read_text())
+    assert [v["armed"] for v in stats["vehicles"]] == [False, False]
+    for vid in (1, 2):
+        s = json.loads((out / f"offboard{vid}_stats.json").read_text())
+        assert s["autopilot_params"]["COM_OF_LOSS_T"] == pytest.approx(5.0) and s["setpoints"] == 0

@@ -28,7 +28,7 @@ from flightstack.vehicle import FlightStack, Measurements
 from ground.config import load_gains
 from ground.kinematics import quat_from_euler
 from ground.offboard_config import load_offboard
-from ground.peer_packet import STATUS_ENGAGED, STATUS_TELEMETRY_OK, PeerPacket
+from ground.peer_packet import STATUS_ENGAGED, STATUS_READY, PeerPacket
 from ground.reference import CH_X, CH_YAW, CH_Z
 from ground.runconfig import load_run_configs
 from mavlink_bridge.autopilot import set_attitude_target
@@ -53,7 +53,7 @@ def limits(meaning: str) -> SetpointLimits:
 
 
 def peer_packet(sender: int) -> PeerPacket:
-    p = PeerPacket(vehicle_id=sender, seq=0, t_s=0.0, status=STATUS_TELEMETRY_OK | STATUS_ENGAGED)
+    p = PeerPacket(vehicle_id=sender, seq=0, t_s=0.0, status=STATUS_READY | STATUS_ENGAGED)
     p.xi[:] = (0.0, 0.0, 0.0 if sender == 1 else -1.0, -1.0)
     p.formation_size[:] = (1.0, 0.0, 0.0)
     return p
@@ -138,11 +138,11 @@ def test_position_step_ticks_and_publishes_with_the_harness_status() -> None:
     fs, peer, _ = flight_stack(2)
     fs.reset(meas_at())
     assert peer.published == [(-1, 0)]
-    fs.packet.status = STATUS_TELEMETRY_OK
+    fs.packet.status = STATUS_READY
     for k in range(3):
         assert fs.position_step(meas_at(t_s=k * DT))
     assert fs.tick == 3
-    assert peer.published[1:] == [(0, STATUS_TELEMETRY_OK), (1, STATUS_TELEMETRY_OK), (2, STATUS_TELEMETRY_OK)]
+    assert peer.published[1:] == [(0, STATUS_READY), (1, STATUS_READY), (2, STATUS_READY)]
     assert fs.ratio == 1 and fs.dt_pos_s == pytest.approx(DT)
 
 

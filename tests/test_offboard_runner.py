@@ -27,7 +27,8 @@ def test_an_unexpected_error_in_the_loop_hands_both_vehicles_back_to_hold(tmp_pa
     with vehicle_mode_plant(tmp_path, COM_OF_LOSS_T_S) as plant:
         cfgs = load_run_configs("scenario1")
         cfgs = replace(cfgs, sitl=cfgs.sitl.with_all_ports(plant.ports))
-        ocfg = load_offboard()
+        # the check at connect refuses a COM_OF_LOSS_T that long; this test wants it long on purpose
+        ocfg = replace(load_offboard(), px4_offboard_loss_max_s=2 * COM_OF_LOSS_T_S)
         out = tmp_path / "offboard"
         out.mkdir()
         controllers = [

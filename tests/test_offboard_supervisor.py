@@ -15,14 +15,14 @@ from flightstack.offboard_supervisor import (
     OffboardSupervisor,
     Phase,
 )
-from ground.peer_packet import STATUS_ARMED, STATUS_ENGAGED, STATUS_HANDED_BACK, STATUS_TELEMETRY_OK
+from ground.peer_packet import STATUS_ARMED, STATUS_ENGAGED, STATUS_HANDED_BACK, STATUS_READY
 
 PRE_S = 1.5  # configs/offboard.toml's pre_offboard_stream_s
 RETRY_S = 1.0
 ATTEMPTS = 3
 DT = 0.01  # 100 Hz setpoint ticks
-PEER_OK = STATUS_TELEMETRY_OK
-PEER_ENGAGED = STATUS_TELEMETRY_OK | STATUS_ARMED | STATUS_ENGAGED
+PEER_OK = STATUS_READY
+PEER_ENGAGED = STATUS_READY | STATUS_ARMED | STATUS_ENGAGED
 
 
 def healthy(**overrides: object) -> Inputs:
@@ -136,7 +136,7 @@ def test_happy_path_px4_timing() -> None:
     for t, a in rig.log:
         if t >= t_eng:
             assert a.stream and not a.neutral_setpoint
-            assert a.status & STATUS_ENGAGED and a.status & STATUS_TELEMETRY_OK and a.status & STATUS_ARMED
+            assert a.status & STATUS_ENGAGED and a.status & STATUS_READY and a.status & STATUS_ARMED
             assert not a.status & STATUS_HANDED_BACK
             assert a.commands == []
         else:
@@ -149,7 +149,7 @@ def test_status_bits_follow_inputs() -> None:
     act = sup.step(healthy(telemetry_ok=False, telemetry_problem="no position", now_s=0.0))
     assert act.status == 0
     act = sup.step(healthy(now_s=0.01, autopilot_armed=True))
-    assert act.status == STATUS_TELEMETRY_OK | STATUS_ARMED
+    assert act.status == STATUS_READY | STATUS_ARMED
 
 
 def test_no_arm_without_request_but_pilot_may_arm() -> None:
@@ -172,7 +172,7 @@ def test_no_arm_without_request_but_pilot_may_arm() -> None:
         {"telemetry_ok": False, "telemetry_problem": "no position"},
         {"peer_fresh": False},
         {"peer_status": 0},  # peer telemetry not ok
-        {"peer_status": STATUS_TELEMETRY_OK | STATUS_HANDED_BACK},
+        {"peer_status": STATUS_READY | STATUS_HANDED_BACK},
         {"gcs_lost": True},
         {"velocity_problem": "horizontal speed 4.00 m/s above MPC_XY_VEL_MAX 3"},
     ],
@@ -200,8 +200,8 @@ TRIPS = [
     ({"telemetry_ok": False, "telemetry_problem": "position stale"}, "telemetry: position stale"),
     ({"peer_fresh": False}, "peer lost"),
     ({"peer_status": PEER_ENGAGED | STATUS_HANDED_BACK}, "peer handed its vehicle back"),
-    ({"peer_status": STATUS_ENGAGED}, "peer telemetry unhealthy"),
-    ({"peer_status": STATUS_TELEMETRY_OK | STATUS_ARMED}, "peer left the formation"),
+    ({"peer_status": STATUS_ENGAGED}, "peer not ready"),
+    ({"peer_status": STATUS_READY | STATUS_ARMED}, "peer left the formation"),
     ({"gcs_lost": True}, "ground station lost"),
     ({"velocity_problem": "climb rate 2.50 m/s above MPC_Z_VEL_MAX_UP 2"}, "climb rate 2.50 m/s"),
     ({"stop_requested": "stopped (Ctrl-C / SIGTERM)"}, "stopped (Ctrl-C / SIGTERM)"),

@@ -12,6 +12,7 @@ import json
 import math
 import signal
 import socket
+import struct
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -24,6 +25,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from ground.config import load_gains, load_vehicle
 from ground.kinematics import quat_from_euler
 from ground.scenario import load_scenario
+from mavlink_bridge.autopilot import decode_param_value
 from mavlink_bridge.server.component import MS_PER_S
 from sim_plant.plant import Plant
 from sim_plant.px4_vehicle import (
@@ -669,3 +671,26 @@ def test_process_offboard_proof_of_life_nan_setpoints_and_loss_failsafe(vehicle_
         f"after the last setpoint (COM_OF_LOSS_T {PROC_COM_OF_LOSS_T_S} s), in the HEARTBEAT {hb_s - last_sp:.3f} s "
         f"after; wall {time.monotonic() - t_wall0:.1f} s"
     )
+
+
+def _read_params(rig: Rig, names: list[str | int]) -> dict[str, mavlink.MAVLink_param_value_message]:
+    c = rig.clients[0]
+    for name in names:
+        by_id = isinstance(name, str)
+        c.send(
+            mavlink.MAVLink_param_request_read_message(1, 1, (name if by_id else "").encode(), -1 if by_id else name)
+        )
+    rig.service_only()
+    return {str(m.param_id): m for m in c.of_type("PARAM_VALUE")}
+
+
+def test_the_autopilot_parameters_an_offboard_controller_checks_are_answered_as_px4_encodes_them(rig: Rig) -> None:
+    got = _read_params(rig, ["COM_OF_LOSS_T", "COM_OBL_RC_ACT", "MPC_THR_HOVER", "NO_SUCH_PARAM", 1])
+    assert set(got) == {"COM_OF_LOSS_T", "COM_OBL_RC_ACT", "MPC_THR_HOVER"}  # index 1 is COM_OBL_RC_ACT again
+    assert got["COM_OF_LOSS_T"].param_value == pytest.approx(COM_OF_LOSS_T_S)
+    action = got["COM_OBL_RC_ACT"]
+    assert action.param_type == mavlink.MAV_PARAM_TYPE_INT32
+    assert struct.unpack("<i", struct.pack("<f", action.param_value))[0] == 5  # Hold, bytewise as PX4 sends it
+    assert decode_param_value(action.param_value, action.param_type, bytewise=True) == 5.0
+    v = load_vehicle()
+    assert got["MPC_THR_HOVER"].param_value == pytest.approx(v.mass_kg * v.gravity_m_s2 / v.max_thrust_n, rel=1e-6)

@@ -2,7 +2,8 @@
 
 :class:`AutopilotLink` finds the one autopilot it may fly (by system id and autopilot type, never
 another vehicle or component on the same link), keeps what its HEARTBEATs and COMMAND_ACKs say
-(armed, mode, a DO_SET_MODE that was accepted but not yet reflected), feeds position, attitude and
+(armed, mode, a DO_SET_MODE that was accepted but not yet reflected), reads back the autopilot's
+safety parameters (:mod:`flightstack.autopilot_checks`), feeds position, attitude and
 odometry samples to the :class:`~flightstack.telemetry_monitor.TelemetryMonitor`, asks for the
 telemetry rates it needs (and asks again when a stream falls below them), and sends our HEARTBEAT,
 the attitude setpoints and the commands. Everything in and out is recorded in a .tlog. A broken
@@ -23,6 +24,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 
 from flightstack.attitude_setpoint import AttitudeSetpoint
+from flightstack.autopilot_checks import PARAMS
 from flightstack.offboard_supervisor import CMD_ARM, CMD_HOLD, CMD_OFFBOARD
 from flightstack.telemetry_monitor import TelemetryMonitor
 from ground.offboard_config import OffboardConfig
@@ -33,6 +35,7 @@ log = logging.getLogger("offboard")
 MAX_RX_PER_TICK = 200
 INTERVAL_RECHECK_S = 5.0  # a stream below its rate is re-requested at most this often
 COMPANION_HEARTBEAT_PERIOD_S = 1.0
+PARAM_RETRY_S = 1.0  # a safety parameter not answered is asked for again this often
 GCS_SYSID = 255  # until the autopilot is found: then we share its system id, as a companion computer does
 LINK_COUNTS = ("commands", "acks_accepted", "acks_refused", "rx_messages", "rx_bad", "heartbeats",
                "interval_requests")  # fmt: skip
@@ -73,6 +76,10 @@ class AutopilotLink:
         self.fatal = ""  # set when the vehicle must not be flown from here (wrong autopilot)
         self.counts = dict.fromkeys(LINK_COUNTS, 0)
         self.acks: list[dict[str, object]] = []
+        self.params: dict[str, float] = {}  # the autopilot's safety parameters read back (PARAMS)
+        self._param_names = PARAMS[dialect.name]
+        self._params_asked_s = -math.inf
+        self._params_since_s: float | None = None  # when the autopilot was found: the read timeout runs from here
         self._other_systems: set[int] = set()
         self._last_mode_cmd = ""
         self._interval_checked_s = -math.inf
@@ -139,6 +146,11 @@ class AutopilotLink:
                                  tuple(o.q), (o.vx, o.vy, o.vz), (o.rollspeed, o.pitchspeed, o.yawspeed))  # fmt: skip
         elif kind == "COMMAND_ACK":
             self._on_ack(m, now_s)
+        elif kind == "PARAM_VALUE":
+            name = str(m.param_id).split("\x00", 1)[0]
+            if name in self._param_names:
+                self.params[name] = self.dialect.param_value(float(m.param_value), int(m.param_type))
+                log.info("vehicle %d: autopilot %s = %g", self.vehicle_id, name, self.params[name])
         elif kind == "STATUSTEXT":
             text = str(m.text).rstrip("\x00")
             log.info("vehicle %d autopilot: %s", self.vehicle_id, text)
@@ -163,6 +175,7 @@ class AutopilotLink:
             log.info("vehicle %d: %s autopilot %d/%d (%s)", self.vehicle_id, self.dialect.name, src[0], src[1],
                      self.dialect.mode_name(int(m.custom_mode)))  # fmt: skip
             self.request_intervals()
+            self._params_since_s = now_s
         if src != self.target:
             return
         self.counts["heartbeats"] += 1
@@ -240,6 +253,25 @@ class AutopilotLink:
         self.counts["commands"] += 1
         self.send(ap.gripper_release(*self.target))
         return True
+
+    def read_params(self, now_s: float) -> str:
+        """Ask for the safety parameters not read yet (again every ``PARAM_RETRY_S``); "pending", "read" or
+        "timeout" (no answer for some of them within ``params_read_timeout_s`` of finding the autopilot)."""
+        missing = [n for n in self._param_names if n not in self.params]
+        if not missing:
+            return "read"
+        if self.target is None or self._params_since_s is None:
+            return "pending"
+        if now_s - self._params_since_s > self.ocfg.params_read_timeout_s:
+            return "timeout"
+        if now_s - self._params_asked_s >= PARAM_RETRY_S:
+            self._params_asked_s = now_s
+            for name in missing:
+                self.send(ap.param_request_read(*self.target, name))
+        return "pending"
+
+    def missing_params(self) -> list[str]:
+        return [n for n in self._param_names if n not in self.params]
 
     def request_intervals(self) -> None:
         assert self.target is not None

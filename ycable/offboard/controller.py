@@ -30,6 +30,7 @@ from flightstack.attitude_setpoint import (
     SetpointLimits,
     attitude_setpoint,
 )  # fmt: skip
+from flightstack.autopilot_checks import check
 from flightstack.mission_clock import MissionClock
 from flightstack.offboard_supervisor import Inputs, OffboardSupervisor, Phase
 from flightstack.telemetry_monitor import TelemetryMonitor
@@ -129,6 +130,7 @@ class VehicleController:
         self.max_tick_late_wall_s = 0.0
         self.max_tick_late_at_s = 0.0
         self._next_checkpoint_s = 0.0
+        self._autopilot_verdict: str | None = None  # None until the safety parameters are read and judged
 
     @property
     def link(self) -> AutopilotLink:
@@ -148,7 +150,9 @@ class VehicleController:
         if ok:
             self.tel.fill(self.meas, now_s)
             self.have_meas = True
-        act = self.sup.step(self._inputs(now_s, ok, problem, peer_age_scale))
+        inp = self._inputs(now_s, ok, problem, peer_age_scale)
+        inp.autopilot_problem = self._autopilot_problem(now_s)
+        act = self.sup.step(inp)
         for level, text in act.messages:
             self._event(level, text)
         if self.have_meas:
@@ -182,6 +186,30 @@ class VehicleController:
             s.stop("mission complete")
         inp.stop_requested = s.stop_reason
         return inp
+
+    def _autopilot_problem(self, now_s: float) -> str:
+        """Why the autopilot may not be flown from here ("" once its safety parameters passed); decided once."""
+        if self._autopilot_verdict is not None:
+            return self._autopilot_verdict
+        state = self.link.read_params(now_s)
+        if state == "pending":
+            return "reading its safety parameters"
+        if state == "timeout":
+            missing = ", ".join(self.link.missing_params())
+            verdict = f"no answer for {missing} within {self.settings.ocfg.params_read_timeout_s:g} s"
+        else:
+            s = self.settings
+            refusals, warnings = check(self.dialect.name, self.link.params, s.ocfg, s.limits.hover_thrust,
+                                       s.limits.meaning if self.dialect.name == "ardupilot" else "thrust")  # fmt: skip
+            for w in warnings:
+                self._event("warning", f"autopilot check: {w}")
+            verdict = "; ".join(refusals)
+        if verdict:
+            self._event("error", f"refusing to fly this vehicle: {verdict}")
+        else:
+            self._event("info", "autopilot safety parameters checked")
+        self._autopilot_verdict = verdict
+        return verdict
 
     def _position_loop(self, now_s: float, engaged_now: bool, status: int) -> None:
         if engaged_now or not self._fs_started:
@@ -280,6 +308,8 @@ class VehicleController:
             "telemetry": self.tel.counts,
             "zenoh": self.zenoh.stats(),
             "acks": link.acks,
+            "autopilot_params": link.params,
+            "autopilot_refused": self._autopilot_verdict,
             "max_tick_late_wall_s": self.max_tick_late_wall_s,
             "max_tick_late_at_s": self.max_tick_late_at_s,
             **self.counts,
