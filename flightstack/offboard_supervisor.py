@@ -16,6 +16,8 @@ Phases::
   (STATUS_READY).
 * STREAMING sends setpoints (PX4 wants > 2 Hz for > 1 s before OFFBOARD) and, only when arming was
   requested (``--arm`` or a ground station's ARM), arms; without a request it waits for the pilot.
+  It switches only airborne: below the minimum height above the autopilot's home (``height_problem``)
+  it waits for a take-off, so the formation never opens on the ground.
 * A trip (stale or bad telemetry, lost peer, the peer handing back or dropping out of the formation,
   a lost ground station, a velocity limit, a stop request, the mission's end) hands the vehicle back:
   setpoints stop and the autopilot's hold mode is requested until the HEARTBEAT shows it has left
@@ -62,6 +64,7 @@ class Inputs:
     arm_requested: bool = False
     stop_requested: str = ""  # non-empty: hand back with this reason (Ctrl-C, mission end)
     autopilot_problem: str = ""  # non-empty: the autopilot's safety parameters are unread or unsafe
+    height_problem: str = ""  # non-empty: too low (or no home yet) to open the formation
 
 
 @dataclass
@@ -172,6 +175,9 @@ class OffboardSupervisor:
                 self._command(inp, act, CMD_ARM)
             else:
                 self._note(act, "healthy, waiting for arming (request it with --arm or from the ground station)")
+            return
+        if inp.height_problem:
+            self._note(act, f"waiting: {inp.height_problem}")
             return
         if inp.now_s - self._stream_start_s > self.pre_offboard_s:
             self.phase = Phase.SWITCHING

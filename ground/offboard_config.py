@@ -32,6 +32,7 @@ class OffboardConfig:
     pre_offboard_stream_s: float = 1.5
     mode_retry_s: float = 1.0
     mode_attempts: int = 5
+    min_engage_height_m: float = 0.5
     tilt_max_rad: float = math.radians(35.0)
     thrust_min: float = 0.12
     thrust_max: float = 0.9
@@ -119,6 +120,7 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
         pre_offboard_stream_s=mode.number("pre_offboard_stream_s", gt=1.0, le=10),
         mode_retry_s=mode.number("mode_retry_s", gt=0),
         mode_attempts=int(attempts),
+        min_engage_height_m=mode.number("min_engage_height_m", ge=0, le=100),
         tilt_max_rad=math.radians(lim.number("MPC_TILTMAX_AIR", gt=0, le=89)),
         thrust_min=lim.number("MPC_THR_MIN", ge=0, lt=1),
         thrust_max=lim.number("MPC_THR_MAX", gt=0, le=1),

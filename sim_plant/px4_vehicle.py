@@ -185,7 +185,8 @@ class Px4Vehicle(ServerOwner):
         self._sp_stream_start_s = math.inf  # start of the current unbroken (> 2 Hz) stream
         self.sp_euler = np.zeros(3)  # phi_d, theta_d, psi_d from q
         self.sp_thrust = 0.0  # normalized collective thrust 0..1
-        self.home_ned_m = self.ctl.pos_ned_m.copy()  # PX4 sets home where it armed; the plant starts in hover here
+        # PX4 sets home where it armed, on the ground; the plant starts in hover above it (z = 0: the ground)
+        self.home_ned_m = np.array([self.ctl.pos_ned_m[0], self.ctl.pos_ned_m[1], 0.0])
 
     # --- public API ---------------------------------------------------------------------------------
     @property
@@ -389,7 +390,7 @@ class Px4Vehicle(ServerOwner):
                                                   min(bad, UINT16_MAX), 0, 0, 0, 0)  # fmt: skip
 
     def _home_position(self) -> mavlink.MAVLink_home_position_message:
-        """Home: the start position in the local frame (no GPS: latitude/longitude 0, as PX4 with mocap)."""
+        """Home: on the ground below the start, in the local frame (no GPS: latitude/longitude 0, as PX4 with mocap)."""
         x, y, z = map(float, self.home_ned_m)
         return mavlink.MAVLink_home_position_message(0, 0, 0, x, y, z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
                                                      int(self.now_s * US_PER_S))  # fmt: skip

@@ -86,3 +86,19 @@ def test_the_supervisor_does_not_fly_a_vehicle_whose_autopilot_failed_its_checks
     inp.autopilot_problem = ""
     act = sup.step(inp)
     assert act.stream and act.status & STATUS_READY and sup.phase == Phase.STREAMING
+
+
+def test_the_formation_is_not_opened_below_the_engage_height() -> None:
+    """Armed and streamed long enough, but too low above home: no OFFBOARD until the vehicle has taken off."""
+    sup = OffboardSupervisor(OCFG.pre_offboard_stream_s, OCFG.mode_retry_s, OCFG.mode_attempts)
+    inp = Inputs(telemetry_ok=True, peer_fresh=True, peer_status=STATUS_READY, autopilot_armed=True,
+                 height_problem="lower than 0.5 m above home (the engage height): take off first")  # fmt: skip
+    for k in range(500):  # 5 s: far past the pre-offboard stream
+        inp.now_s = k * 0.01
+        act = sup.step(inp)
+        assert "offboard" not in act.commands
+    assert sup.phase == Phase.STREAMING and act.stream  # still the proof-of-life stream, ready to go
+    inp.height_problem = ""
+    inp.now_s += 0.01
+    act = sup.step(inp)
+    assert sup.phase == Phase.SWITCHING and act.commands == ["offboard"]

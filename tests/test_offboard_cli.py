@@ -172,3 +172,35 @@ def test_an_autopilot_whose_offboard_loss_timeout_is_too_long_is_not_flown(tmp_p
     for vid in (1, 2):
         s = json.loads((out / f"offboard{vid}_stats.json").read_text())
         assert s["autopilot_params"]["COM_OF_LOSS_T"] == pytest.approx(5.0) and s["setpoints"] == 0
+
+
+def test_below_the_engage_height_the_formation_is_not_opened(tmp_path: Path) -> None:
+    """The vehicles hover 1 m above home; with min_engage_height_m = 2 they are armed and streamed to but never
+    switched to OFFBOARD: the formation must not open on (or near) the ground."""
+    config = config_with(tmp_path, r"^min_engage_height_m = [0-9.]+", "min_engage_height_m = 2.0")
+    with vehicle_mode_plant(tmp_path, com_of_loss_t_s=1.0) as plant:
+        sitl = load_sitl().with_all_ports(plant.ports)
+        argv = [sys.executable, "-m", "ycable", "offboard", "--arm", "--ports", ",".join(map(str, plant.ports)),
+                "--offboard-config", str(config), "--out", str(tmp_path / "out"),
+                "--instance", "0", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[0]}",
+                "--instance", "1", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[1]}"]  # fmt: skip
+        log_path = tmp_path / "offboard.stderr.log"
+        with log_path.open("wb") as err:
+            proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+        try:
+            waiting = "waiting: lower than 2 m above home (the engage height): take off first"
+            deadline = time.monotonic() + ENGAGE_TIMEOUT_S
+            while time.monotonic() < deadline and log_path.read_text().count(waiting) < 2:
+                time.sleep(0.1)
+            time.sleep(3.0)  # twice the pre-offboard stream: a controller that ignored the height would switch now
+            assert stop(proc) == 0, log_path.read_text()[-3000:]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        log = log_path.read_text()
+        for vid in (1, 2):
+            assert f"vehicle {vid}: {waiting}" in log, log[-3000:]
+        assert "-> offboard" not in log and log.count(waiting) == 2  # said once each, not every tick
+        assert stop(plant.proc) == 0
+    stats = json.loads((plant.out / "plant_stats.json").read_text())
+    assert [v["mode"] for v in stats["vehicles"]] == ["POSCTL", "POSCTL"]  # never OFFBOARD

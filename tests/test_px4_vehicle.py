@@ -694,3 +694,13 @@ def test_the_autopilot_parameters_an_offboard_controller_checks_are_answered_as_
     assert decode_param_value(action.param_value, action.param_type, bytewise=True) == 5.0
     v = load_vehicle()
     assert got["MPC_THR_HOVER"].param_value == pytest.approx(v.mass_kg * v.gravity_m_s2 / v.max_thrust_n, rel=1e-6)
+
+
+def test_home_is_on_the_ground_below_the_start(rig: Rig) -> None:
+    """PX4 sets home where it armed, on the ground: an offboard controller measures its height above it."""
+    c = rig.clients[0]
+    c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+    rig.service_only()
+    (home,) = c.of_type("HOME_POSITION")
+    assert (home.x, home.y, home.z) == pytest.approx((POS1[0], POS1[1], 0.0))
+    assert c.acks(mavlink.MAV_CMD_REQUEST_MESSAGE) == [mavlink.MAV_RESULT_ACCEPTED]

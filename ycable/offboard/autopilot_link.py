@@ -80,6 +80,8 @@ class AutopilotLink:
         self._param_names = PARAMS[dialect.name]
         self._params_asked_s = -math.inf
         self._params_since_s: float | None = None  # when the autopilot was found: the read timeout runs from here
+        self.home_ned_m: tuple[float, float, float] | None = None  # HOME_POSITION in the autopilot's local frame
+        self._home_asked_s = -math.inf
         self._other_systems: set[int] = set()
         self._last_mode_cmd = ""
         self._interval_checked_s = -math.inf
@@ -146,6 +148,12 @@ class AutopilotLink:
                                  tuple(o.q), (o.vx, o.vy, o.vz), (o.rollspeed, o.pitchspeed, o.yawspeed))  # fmt: skip
         elif kind == "COMMAND_ACK":
             self._on_ack(m, now_s)
+        elif kind == "HOME_POSITION":
+            home = (float(m.x), float(m.y), float(m.z))
+            if all(math.isfinite(c) for c in home):
+                if self.home_ned_m is None:
+                    log.info("vehicle %d: home at %.2f, %.2f, %.2f m (local NED)", self.vehicle_id, *home)
+                self.home_ned_m = home
         elif kind == "PARAM_VALUE":
             name = str(m.param_id).split("\x00", 1)[0]
             if name in self._param_names:
@@ -269,6 +277,14 @@ class AutopilotLink:
             for name in missing:
                 self.send(ap.param_request_read(*self.target, name))
         return "pending"
+
+    def request_home(self, now_s: float) -> None:
+        """Ask for HOME_POSITION (MAV_CMD_REQUEST_MESSAGE) until it has come, every ``PARAM_RETRY_S``."""
+        if self.target is None or self.home_ned_m is not None or now_s - self._home_asked_s < PARAM_RETRY_S:
+            return
+        self._home_asked_s = now_s
+        msg_id = float(M.MAVLINK_MSG_ID_HOME_POSITION)
+        self.send(ap.command_long(*self.target, M.MAV_CMD_REQUEST_MESSAGE, (msg_id,)))
 
     def missing_params(self) -> list[str]:
         return [n for n in self._param_names if n not in self.params]

@@ -152,6 +152,7 @@ class VehicleController:
             self.have_meas = True
         inp = self._inputs(now_s, ok, problem, peer_age_scale)
         inp.autopilot_problem = self._autopilot_problem(now_s)
+        inp.height_problem = self._height_problem(now_s) if ok else ""
         act = self.sup.step(inp)
         for level, text in act.messages:
             self._event(level, text)
@@ -210,6 +211,18 @@ class VehicleController:
             self._event("info", "autopilot safety parameters checked")
         self._autopilot_verdict = verdict
         return verdict
+
+    def _height_problem(self, now_s: float) -> str:
+        """Too low above the autopilot's home to open the formation ("" high enough); asks for the home."""
+        link = self.link
+        link.request_home(now_s)
+        if link.home_ned_m is None:
+            return "no HOME_POSITION from the autopilot yet"
+        height_m = link.home_ned_m[2] - float(self.tel.pos_ned_m[2])  # NED: up is -z
+        floor_m = self.settings.ocfg.min_engage_height_m
+        if height_m < floor_m:
+            return f"lower than {floor_m:g} m above home (the engage height): take off first"
+        return ""
 
     def _position_loop(self, now_s: float, engaged_now: bool, status: int) -> None:
         if engaged_now or not self._fs_started:
