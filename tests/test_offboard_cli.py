@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from processes import stop, vehicle_mode_plant
+from processes import VehicleProcess, stop, vehicle_mode_plant
 
 from flightstack.offboard_supervisor import Phase
 from ground.config_file import CONFIG_DIR
@@ -43,6 +43,27 @@ def config_with(tmp_path: Path, pattern: str, replacement: str) -> Path:
     path = tmp_path / "offboard.toml"
     path.write_text(new)
     return path
+
+
+def offboard_both(plant: VehicleProcess, out: Path, log_path: Path, *extra: str) -> subprocess.Popen[bytes]:
+    """One ``ycable offboard --arm`` process flying both vehicles of ``plant``; its log goes to ``log_path``."""
+    sitl = load_sitl().with_all_ports(plant.ports)
+    argv = [sys.executable, "-m", "ycable", "offboard", "--arm", "--ports", ",".join(map(str, plant.ports)),
+            "--out", str(out), *extra,
+            "--instance", "0", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[0]}",
+            "--instance", "1", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[1]}"]  # fmt: skip
+    with log_path.open("wb") as err:
+        return subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+
+
+def wait_for_log(log_path: Path, text: str, count: int, timeout_s: float = 30.0) -> None:
+    """Until ``text`` stands ``count`` times in the log (arming, 1.5 s of stream, the switch: a few seconds here,
+    generous for a loaded host); fails with the log's tail."""
+    deadline = time.monotonic() + timeout_s
+    while log_path.read_text().count(text) < count:
+        if time.monotonic() > deadline:
+            raise AssertionError(log_path.read_text()[-3000:])
+        time.sleep(0.1)
 
 
 def test_a_bad_config_exits_2_naming_file_and_key(tmp_path: Path) -> None:
@@ -109,14 +130,8 @@ def test_one_process_flies_both_vehicles(tmp_path: Path) -> None:
 def test_a_controller_killed_outright_leaves_its_rows_and_stats(tmp_path: Path) -> None:
     """SIGKILL gives no chance to write anything at the end: rows and stats must already be on disk."""
     with vehicle_mode_plant(tmp_path, com_of_loss_t_s=1.0) as plant:
-        ports = ",".join(map(str, plant.ports))
-        sitl = load_sitl().with_all_ports(plant.ports)
         out = tmp_path / "out"
-        argv = [sys.executable, "-m", "ycable", "offboard", "--arm", "--ports", ports, "--out", str(out),
-                "--instance", "0", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[0]}",
-                "--instance", "1", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[1]}"]  # fmt: skip
-        with (tmp_path / "offboard.stderr.log").open("wb") as err:
-            proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+        proc = offboard_both(plant, out, tmp_path / "offboard.stderr.log")
         try:
             stats_file = out / "offboard1_stats.json"
             deadline = time.monotonic() + ENGAGE_TIMEOUT_S
@@ -145,19 +160,11 @@ def test_a_controller_killed_outright_leaves_its_rows_and_stats(tmp_path: Path) 
 def test_an_autopilot_whose_offboard_loss_timeout_is_too_long_is_not_flown(tmp_path: Path) -> None:
     """COM_OF_LOSS_T read back at connect (PARAM_REQUEST_READ): 5 s is refused, nothing is armed."""
     with vehicle_mode_plant(tmp_path, com_of_loss_t_s=5.0) as plant:
-        sitl = load_sitl().with_all_ports(plant.ports)
-        out = tmp_path / "out"
-        argv = [sys.executable, "-m", "ycable", "offboard", "--arm", "--ports", ",".join(map(str, plant.ports)),
-                "--out", str(out), "--instance", "0", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[0]}",
-                "--instance", "1", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[1]}"]  # fmt: skip
-        log_path = tmp_path / "offboard.stderr.log"
-        with log_path.open("wb") as err:
-            proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+        out, log_path = tmp_path / "out", tmp_path / "offboard.stderr.log"
+        proc = offboard_both(plant, out, log_path)
+        refusal = "refusing to fly this vehicle: COM_OF_LOSS_T 5 s above 1 s"
         try:
-            deadline = time.monotonic() + ENGAGE_TIMEOUT_S
-            refusal = "refusing to fly this vehicle: COM_OF_LOSS_T 5 s above 1 s"
-            while time.monotonic() < deadline and log_path.read_text().count(refusal) < 2:
-                time.sleep(0.1)
+            wait_for_log(log_path, refusal, 2, ENGAGE_TIMEOUT_S)
             time.sleep(2.0)  # past the pre-offboard stream: a controller that ignored the verdict would arm now
             assert stop(proc) == 0, log_path.read_text()[-3000:]
         finally:
@@ -179,19 +186,11 @@ def test_below_the_engage_height_the_formation_is_not_opened(tmp_path: Path) -> 
     switched to OFFBOARD: the formation must not open on (or near) the ground."""
     config = config_with(tmp_path, r"^min_engage_height_m = [0-9.]+", "min_engage_height_m = 2.0")
     with vehicle_mode_plant(tmp_path, com_of_loss_t_s=1.0) as plant:
-        sitl = load_sitl().with_all_ports(plant.ports)
-        argv = [sys.executable, "-m", "ycable", "offboard", "--arm", "--ports", ",".join(map(str, plant.ports)),
-                "--offboard-config", str(config), "--out", str(tmp_path / "out"),
-                "--instance", "0", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[0]}",
-                "--instance", "1", "--vehicle", f"udpin:{HOST}:{sitl.api_remote_ports[1]}"]  # fmt: skip
         log_path = tmp_path / "offboard.stderr.log"
-        with log_path.open("wb") as err:
-            proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+        proc = offboard_both(plant, tmp_path / "out", log_path, "--offboard-config", str(config))
+        waiting = "waiting: lower than 2 m above home (the engage height): take off first"
         try:
-            waiting = "waiting: lower than 2 m above home (the engage height): take off first"
-            deadline = time.monotonic() + ENGAGE_TIMEOUT_S
-            while time.monotonic() < deadline and log_path.read_text().count(waiting) < 2:
-                time.sleep(0.1)
+            wait_for_log(log_path, waiting, 2, ENGAGE_TIMEOUT_S)
             time.sleep(3.0)  # twice the pre-offboard stream: a controller that ignored the height would switch now
             assert stop(proc) == 0, log_path.read_text()[-3000:]
         finally:

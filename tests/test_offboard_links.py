@@ -22,15 +22,15 @@ HOST = "127.0.0.1"
 RECV_TIMEOUT_S = 2.0  # one HEARTBEAT is sent at the first service; generous for a loaded machine
 
 
-def _heartbeat_source(sock: socket.socket) -> tuple[int, int]:
+def _first(sock: socket.socket, msg_type: str) -> mavlink.MAVLink_message:
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
     sock.settimeout(RECV_TIMEOUT_S)
     while True:
         data, _ = sock.recvfrom(65535)
         for m in parser.parse_buffer(data) or []:
-            if m.get_type() == "HEARTBEAT":
-                return m.get_srcSystem(), m.get_srcComponent()
+            if m.get_type() == msg_type:
+                return m
 
 
 @pytest.mark.parametrize("sysid", [7, 42])
@@ -48,21 +48,11 @@ def test_the_ground_station_link_speaks_as_the_vehicle_it_flies(tmp_path: Path, 
         assert c.link.sysid == sysid
         assert c.gcs is not None
         c.gcs.service(0.0, armed=False, meas=None)
-        assert _heartbeat_source(gcs) == (sysid, load_offboard().component_id)
+        hb = _first(gcs, "HEARTBEAT")
+        assert (hb.get_srcSystem(), hb.get_srcComponent()) == (sysid, load_offboard().component_id)
     finally:
         c.finish()
         gcs.close()
-
-
-def _first(sock: socket.socket, msg_type: str) -> mavlink.MAVLink_message:
-    parser = mavlink.MAVLink(None)
-    parser.robust_parsing = True
-    sock.settimeout(RECV_TIMEOUT_S)
-    while True:
-        data, _ = sock.recvfrom(65535)
-        for m in parser.parse_buffer(data) or []:
-            if m.get_type() == msg_type:
-                return m
 
 
 def test_the_ground_station_sees_the_attitude_target_the_autopilot_was_sent(tmp_path: Path) -> None:
