@@ -201,7 +201,7 @@ class VehicleController:
         else:
             s = self.settings
             refusals, warnings = check(self.dialect.name, self.link.params, s.ocfg, s.limits.hover_thrust,
-                                       s.limits.meaning if self.dialect.name == "ardupilot" else "thrust")  # fmt: skip
+                                       s.limits.meaning)  # fmt: skip
             for w in warnings:
                 self._event("warning", f"autopilot check: {w}")
             verdict = "; ".join(refusals)
