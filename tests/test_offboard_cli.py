@@ -66,6 +66,19 @@ def wait_for_log(log_path: Path, text: str, count: int, timeout_s: float = 30.0)
         time.sleep(0.1)
 
 
+def watch_then_stop(proc: subprocess.Popen[bytes], log_path: Path, text: str, count: int, hold_s: float) -> str:
+    """Until ``text`` stands ``count`` times in the log, then ``hold_s`` more (time for a controller that ignored
+    what it logged to act on it), then Ctrl-C (its clean exit, which must be 0); the whole log."""
+    try:
+        wait_for_log(log_path, text, count, ENGAGE_TIMEOUT_S)
+        time.sleep(hold_s)
+        assert stop(proc) == 0, log_path.read_text()[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return log_path.read_text()
+
+
 def test_a_bad_config_exits_2_naming_file_and_key(tmp_path: Path) -> None:
     bad = config_with(tmp_path, r"^MPC_THR_MIN = [0-9.]+", "MPC_THR_MIN = 0.95")
     t0 = time.monotonic()
@@ -163,14 +176,7 @@ def test_an_autopilot_whose_offboard_loss_timeout_is_too_long_is_not_flown(tmp_p
         out, log_path = tmp_path / "out", tmp_path / "offboard.stderr.log"
         proc = offboard_both(plant, out, log_path)
         refusal = "refusing to fly this vehicle: COM_OF_LOSS_T 5 s above 1 s"
-        try:
-            wait_for_log(log_path, refusal, 2, ENGAGE_TIMEOUT_S)
-            time.sleep(2.0)  # past the pre-offboard stream: a controller that ignored the verdict would arm now
-            assert stop(proc) == 0, log_path.read_text()[-3000:]
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-        log = log_path.read_text()
+        log = watch_then_stop(proc, log_path, refusal, 2, 2.0)  # 2 s: past the pre-offboard stream, when it would arm
         assert log.count(refusal) == 2, log[-3000:]  # both vehicles
         assert "-> arm" not in log and "streaming setpoints" not in log
         assert stop(plant.proc) == 0
@@ -189,14 +195,9 @@ def test_below_the_engage_height_the_formation_is_not_opened(tmp_path: Path) -> 
         log_path = tmp_path / "offboard.stderr.log"
         proc = offboard_both(plant, tmp_path / "out", log_path, "--offboard-config", str(config))
         waiting = "waiting: lower than 2 m above home (the engage height): take off first"
-        try:
-            wait_for_log(log_path, waiting, 2, ENGAGE_TIMEOUT_S)
-            time.sleep(3.0)  # twice the pre-offboard stream: a controller that ignored the height would switch now
-            assert stop(proc) == 0, log_path.read_text()[-3000:]
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-        log = log_path.read_text()
+        log = watch_then_stop(
+            proc, log_path, waiting, 2, 3.0
+        )  # 3 s: twice the pre-offboard stream, when it would switch
         for vid in (1, 2):
             assert f"vehicle {vid}: {waiting}" in log, log[-3000:]
         assert "-> offboard" not in log and log.count(waiting) == 2  # said once each, not every tick
