@@ -61,8 +61,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.signal import cont2discrete, lfilter
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
@@ -81,6 +79,18 @@ from mavlink_bridge.modes import (  # noqa: E402
     PX4_MAIN_MODE_OFFBOARD,
     px4_mode_name,
 )
+from ycable.tools.attitude_response import (  # noqa: E402  (the analysis, shared with the stand-in's bench)
+    PRE_STEP_S,
+    SETPOINT_HZ,
+    STEP_HOLD_S,
+    Block,
+    StepFigures,
+    fit_model,
+    flight_plan,
+    fmt,
+    sine_fit,
+    step_figures,
+)
 
 NPZ_NAME = "px4_attitude_response.npz"
 G_M_S2 = 9.80665
@@ -92,7 +102,6 @@ STREAMS = {"ATTITUDE": ML.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE_QUATERNION": ML.MAV
            "ATTITUDE_TARGET": ML.MAVLINK_MSG_ID_ATTITUDE_TARGET,
            "LOCAL_POSITION_NED": ML.MAVLINK_MSG_ID_LOCAL_POSITION_NED}  # fmt: skip
 TRUTH_PORT_BASE = 19410  # SIH ground truth: PX4 sends HIL_STATE_QUATERNION from 19450+N to 19410+N
-SETPOINT_HZ = 100.0
 TYPE_MASK = 7  # SET_ATTITUDE_TARGET: body roll/pitch/yaw rates ignored; quaternion and thrust used
 PRE_OFFBOARD_S = 1.5  # setpoints streamed this long (PX4: > 1 s) before asking for OFFBOARD
 TIMESYNC_HZ = 10.0
@@ -106,11 +115,6 @@ EXTRA_PARAMS = ["MC_ROLLRATE_FF", "MC_PITCHRATE_MAX", "IMU_GYRO_CUTOFF", "IMU_DG
 # --- the flight ----------------------------------------------------------------------------------------
 HOVER_MEASURE_S = 5.0  # AUTO.LOITER hover over which ATTITUDE_TARGET.thrust is averaged
 HOVER_MAX_SPEED_M_S = 0.5  # "hovering": in AUTO.LOITER, near the takeoff height and slower than this
-STEP_AMPLITUDES_DEG = (5.0, 10.0)
-STEP_HOLD_S = 1.0
-SINE_AMPLITUDE_DEG = 4.0
-SINE_FREQS_HZ = (0.5, 1.0, 2.0, 4.0)
-SINE_CYCLES = {0.5: 4, 1.0: 6, 2.0: 10, 4.0: 16}  # the 4 Hz response (~0.5 deg) is near the hover wander
 RECENTER_S, LEVEL_S = 5.0, 1.5  # before each block: PD back over the start, then level
 RECENTER_KP, RECENTER_KD, RECENTER_TILT_DEG = 0.8, 1.6, 8.0  # 1/s^2, 1/s
 ALT_KP, ALT_KD = 1.0, 1.5  # 1/s^2, 1/s: the altitude hold in the thrust
@@ -118,45 +122,13 @@ THRUST_MIN, THRUST_MAX = 0.15, 0.85
 MAX_DRIFT_M, MIN_HEIGHT_M = 10.0, 1.0
 
 # --- the analysis --------------------------------------------------------------------------------------
-PRE_STEP_S = 0.2  # baseline window before a step
-FINAL_FRACTION = 0.3  # steady state: the mean over the last 30 % of the hold
 OFFSET_WINDOW_S = 0.5  # TIMESYNC offset: running median over +-this
 ECHO_WINDOW_S = 0.15  # an echo is looked for within this of where TIMESYNC puts the send
-FIT_DT_S = 0.0005
-FIT_DELAYS_S = np.arange(0.0, 0.1001, 0.002)  # coarse grid of the delay, then +-2 ms around the best at FIT_DT_S
 
 
 # ================================================================================================
 # flying
 # ================================================================================================
-@dataclass
-class Block:
-    name: str
-    kind: str  # "step" or "sine"
-    axis: str  # "roll" or "pitch"
-    amplitude_deg: float
-    freq_hz: float = 0.0
-    t0_host_s: float = math.nan  # the pattern itself, after recentering and level
-    t1_host_s: float = math.nan
-
-    def angle_deg(self, t_s: float) -> tuple[float, bool]:
-        """The commanded angle ``t_s`` into the pattern, and whether the pattern is still running."""
-        if self.kind == "step":
-            seq = (0.0, 1.0, 0.0, -1.0, 0.0)
-            k = int(t_s // STEP_HOLD_S)
-            return (self.amplitude_deg * seq[k], True) if k < len(seq) else (0.0, False)
-        dur = SINE_CYCLES[self.freq_hz] / self.freq_hz
-        if t_s >= dur:
-            return 0.0, False
-        return self.amplitude_deg * math.sin(2 * math.pi * self.freq_hz * t_s), True
-
-
-def flight_plan() -> list[Block]:
-    blocks = [Block(f"{ax} steps {a:g} deg", "step", ax, a) for ax in ("roll", "pitch") for a in STEP_AMPLITUDES_DEG]
-    blocks += [Block(f"roll sine {f:g} Hz", "sine", "roll", SINE_AMPLITUDE_DEG, f) for f in SINE_FREQS_HZ]
-    return blocks
-
-
 class Abort(Exception):
     """The vehicle left the box or OFFBOARD: stop the blocks, hand it back."""
 
@@ -544,131 +516,6 @@ def setpoint_times(d: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np
     t = np.where(ok, t_echo, host + np.interp(host, host[ok], (t_echo - host)[ok]))
     outside = (host < host[ok][0]) | (host > host[ok][-1])  # before OFFBOARD nothing is echoed
     return np.where(outside, t_ts, t), t_echo, t_ts
-
-
-def crossing(t: np.ndarray, y: np.ndarray, level: float) -> float:
-    """First time ``y`` reaches ``level`` (linear interpolation between samples); NaN if never."""
-    idx = np.nonzero(y >= level)[0]
-    if len(idx) == 0:
-        return math.nan
-    k = idx[0]
-    if k == 0:
-        return float(t[0])
-    return float(t[k - 1] + (level - y[k - 1]) * (t[k] - t[k - 1]) / (y[k] - y[k - 1]))
-
-
-@dataclass
-class StepFigures:
-    axis: str
-    from_deg: float
-    to_deg: float
-    delay_s: float
-    rise_s: float
-    overshoot_pct: float
-    settle_s: float
-    settle5_s: float
-    ss_error_deg: float
-
-
-def step_figures(axis: str, t_cmd: float, s0: float, s1: float, t_end: float, t_m: np.ndarray,
-                 a_m: np.ndarray) -> StepFigures:  # fmt: skip
-    """The figures of one commanded step ``s0`` -> ``s1`` [rad] sent at PX4 time ``t_cmd``, held until ``t_end``."""
-    pre = (t_m >= t_cmd - PRE_STEP_S) & (t_m < t_cmd)
-    win = (t_m >= t_cmd) & (t_m < t_end)
-    base = float(a_m[pre].mean()) if pre.any() else s0
-    t, y = t_m[win] - t_cmd, (a_m[win] - base) / (s1 - s0)  # 0 -> 1
-    n_final = max(3, int(FINAL_FRACTION * len(y)))
-    y_final = float(y[-n_final:].mean())
-    delay = crossing(t, y, 0.05)
-    rise = crossing(t, y, 0.9 * y_final) - crossing(t, y, 0.1 * y_final)
-    overshoot = max(0.0, 100.0 * (float(y.max()) - y_final) / y_final)
-    ss_err = math.degrees(s1 - float(a_m[win][-n_final:].mean()))
-    return StepFigures(axis, math.degrees(s0), math.degrees(s1), delay, rise, overshoot, settling(t, y, y_final, 0.02),
-                       settling(t, y, y_final, 0.05), ss_err)  # fmt: skip
-
-
-def settling(t: np.ndarray, y: np.ndarray, y_final: float, band: float) -> float:
-    """Time after which ``y`` stays within ``band`` (of the step) of ``y_final``; NaN if it ends outside."""
-    out = np.nonzero(np.abs(y - y_final) > band)[0]
-    if not len(out):
-        return 0.0
-    return float(t[out[-1] + 1]) if out[-1] + 1 < len(t) else math.nan
-
-
-def sine_fit(t: np.ndarray, y: np.ndarray, f_hz: float) -> complex:
-    """Least-squares phasor of ``y`` at ``f_hz``: y ~ c + Re(P exp(j w t)) with P = a - j b for a cos + b sin."""
-    w = 2 * math.pi * f_hz
-    A = np.column_stack([np.ones_like(t), np.cos(w * t), np.sin(w * t)])
-    c = np.linalg.lstsq(A, y, rcond=None)[0]
-    return complex(c[1], -c[2])
-
-
-def model_response(t_grid: np.ndarray, u_grid: np.ndarray, y0: float, wn: float, zeta: float) -> np.ndarray:
-    """y of wn^2 / (s^2 + 2 zeta wn s + wn^2) to the input samples ``u_grid`` (ZOH), at rest at ``y0``."""
-    dt = float(t_grid[1] - t_grid[0])
-    b, a, _ = cont2discrete(([wn * wn], [1.0, 2 * zeta * wn, wn * wn]), dt, method="zoh")
-    return y0 + lfilter(np.ravel(b), a, u_grid - y0)
-
-
-@dataclass
-class ModelFit:
-    axis: str
-    delay_s: float
-    wn_rad_s: float
-    zeta: float
-    rms_deg: float
-    n_samples: int
-
-    def response(self, f_hz: float) -> complex:
-        w = 2 * math.pi * f_hz
-        return (
-            self.wn_rad_s**2
-            / (self.wn_rad_s**2 - w * w + 2j * self.zeta * self.wn_rad_s * w)
-            * np.exp(-1j * w * self.delay_s)
-        )
-
-
-def fit_model(axis: str, segments: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]) -> ModelFit:
-    """Delay + second order fitted to ``segments`` (setpoint times/values, measured times/values, PX4 s, rad).
-
-    For each delay on a grid (2 ms, then 0.5 ms around the best), natural frequency and damping by
-    least squares; the best of all.
-    The command is zero-order held at its (mapped) send times and delayed on a 0.5 ms grid.
-    """
-    prepared = []
-    for t_sp, u_sp, t_m, y_m in segments:
-        t0, t1 = t_m[0], t_m[-1]
-        grid = np.arange(t0, t1 + FIT_DT_S, FIT_DT_S)
-        prepared.append((grid, t_sp, u_sp, t_m, y_m))
-
-    def residuals(x: np.ndarray, delay: float) -> np.ndarray:
-        wn, zeta = x
-        out = []
-        for grid, t_sp, u_sp, t_m, y_m in prepared:
-            k = np.searchsorted(t_sp, grid - delay, side="right") - 1
-            u = np.where(k >= 0, u_sp[np.clip(k, 0, None)], u_sp[0])
-            y = model_response(grid, u, float(y_m[0]), wn, zeta)
-            out.append(np.interp(t_m, grid, y) - y_m)
-        return np.concatenate(out)
-
-    def best_of(delays: np.ndarray, x0: np.ndarray) -> tuple[float, float, np.ndarray]:
-        best = (math.inf, math.nan, x0)
-        for delay in delays:
-            r = least_squares(residuals, x0, args=(float(delay),), bounds=([1.0, 0.05], [200.0, 5.0]))
-            cost = float(np.mean(r.fun**2))
-            if cost < best[0]:
-                best, x0 = (cost, float(delay), r.x), r.x
-        return best
-
-    _, coarse, x_c = best_of(FIT_DELAYS_S, np.array([20.0, 0.7]))
-    fine = np.arange(max(0.0, coarse - 0.002), coarse + 0.00201, FIT_DT_S)
-    cost, delay, (wn, zeta) = best_of(fine, x_c)
-    n = sum(len(s[2]) for s in segments)
-    return ModelFit(axis, delay, float(wn), float(zeta), math.degrees(math.sqrt(cost)), n)
-
-
-def fmt(x: float, scale: float = 1.0, width: int = 7, prec: int = 1) -> str:
-    return f"{'n/a':>{width}}" if not math.isfinite(x) else f"{x * scale:{width}.{prec}f}"
 
 
 def analyze(path: Path) -> None:

@@ -16,12 +16,17 @@ Phases::
   (STATUS_READY).
 * STREAMING sends setpoints (PX4 wants > 2 Hz for > 1 s before OFFBOARD) and, only when arming was
   requested (``--arm`` or a ground station's ARM), arms; without a request it waits for the pilot.
-  It switches only airborne: below the minimum height above the autopilot's home (``height_problem``)
-  it waits for a take-off, so the formation never opens on the ground.
-* A trip (stale or bad telemetry, lost peer, the peer handing back or dropping out of the formation,
-  a lost ground station, a velocity limit, a stop request, the mission's end) hands the vehicle back:
-  setpoints stop and the autopilot's hold mode is requested until the HEARTBEAT shows it has left
-  OFFBOARD. If the autopilot left OFFBOARD itself (pilot, failsafe), nothing is commanded over it.
+  With a take-off requested (``--takeoff``) it then asks the autopilot for its own vertical take-off
+  (MAV_CMD_NAV_TAKEOFF) and waits while ``takeoff_problem`` says the vehicle is not yet steady at the
+  take-off height. It switches only airborne: below the minimum height above the autopilot's home
+  (``height_problem``) it waits for a take-off, so the formation never opens on the ground; and only
+  on a shared frame good enough for the formation (``frame_problem``, :mod:`flightstack.frame`):
+  otherwise it waits and says why.
+* A trip (frames that no longer agree: ``frame_fault``; stale or bad telemetry, lost peer, the peer
+  handing back or dropping out of the formation, a lost ground station, a velocity limit, a stop
+  request, the mission's end) hands the vehicle back: setpoints stop and the autopilot's hold mode is
+  requested until the HEARTBEAT shows it has left OFFBOARD. If the autopilot left OFFBOARD itself
+  (pilot, failsafe), nothing is commanded over it.
 * Before SWITCHING nothing is in our hands, so a problem there only returns to WAIT_HEALTHY.
 """
 
@@ -38,6 +43,7 @@ log = logging.getLogger(__name__)
 CMD_ARM = "arm"
 CMD_OFFBOARD = "offboard"
 CMD_HOLD = "hold"
+CMD_TAKEOFF = "takeoff"
 
 
 class Phase(Enum):
@@ -65,6 +71,11 @@ class Inputs:
     stop_requested: str = ""  # non-empty: hand back with this reason (Ctrl-C, mission end)
     autopilot_problem: str = ""  # non-empty: the autopilot's safety parameters are unread or unsafe
     height_problem: str = ""  # non-empty: too low (or no home yet) to open the formation
+    frame_problem: str = ""  # non-empty: no shared frame yet, or its accuracy fails the gate (flightstack.frame)
+    frame_fault: str = ""  # non-empty: the two vehicles' frames no longer agree: trips in any phase
+    takeoff_requested: bool = False  # take off with the autopilot's own take-off before engaging
+    takeoff_accepted: bool = False  # the autopilot ACKed MAV_CMD_NAV_TAKEOFF with ACCEPTED
+    takeoff_problem: str = ""  # non-empty: not yet steady at the take-off height
 
 
 @dataclass
@@ -136,6 +147,8 @@ class OffboardSupervisor:
             return inp.stop_requested
         if inp.autopilot_problem:
             return f"autopilot: {inp.autopilot_problem}"
+        if inp.frame_fault:
+            return f"frame: {inp.frame_fault}"
         if not inp.telemetry_ok:
             return f"telemetry: {inp.telemetry_problem}"
         if not inp.peer_fresh:
@@ -176,8 +189,17 @@ class OffboardSupervisor:
             else:
                 self._note(act, "healthy, waiting for arming (request it with --arm or from the ground station)")
             return
+        if inp.takeoff_requested and inp.takeoff_problem:
+            if inp.takeoff_accepted:
+                self._note(act, f"taking off: {inp.takeoff_problem}")
+            elif not self._command(inp, act, CMD_TAKEOFF):
+                self._hand_back(inp, act, "the autopilot did not accept the take-off", command_hold=False)
+            return
         if inp.height_problem:
             self._note(act, f"waiting: {inp.height_problem}")
+            return
+        if inp.frame_problem:
+            self._note(act, f"waiting, not engaging: frame: {inp.frame_problem}")
             return
         if inp.now_s - self._stream_start_s > self.pre_offboard_s:
             self.phase = Phase.SWITCHING

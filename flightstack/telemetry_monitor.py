@@ -2,7 +2,8 @@
 
 ``ycable offboard`` feeds every LOCAL_POSITION_NED, ATTITUDE_QUATERNION and ODOMETRY it receives
 (as plain numbers, with its own receive time) and reads back one :class:`Measurements` and a
-health verdict per tick. Checks:
+health verdict per tick (positions in the formation frame: ``fill`` adds the EKF origin's offset,
+:mod:`flightstack.frame`). Checks:
 
 * a sample with a NaN/inf, or a quaternion far from unit norm, is rejected (the last good one stays);
 * a position further than ``max_jump_m`` from the last good one advanced by its velocity is
@@ -22,6 +23,7 @@ from collections import deque
 
 import numpy as np
 
+from flightstack.frame import FormationFrame
 from flightstack.vehicle import Measurements
 from ground.kinematics import euler_from_quat, rot_body_to_ned
 
@@ -65,6 +67,7 @@ class TelemetryMonitor:
         self._arrivals: dict[str, deque[float]] = {name: deque() for name in (POSITION, ATTITUDE, ODOMETRY)}
         self._first_rx: dict[str, float] = {}
         self._rot = np.zeros((3, 3))
+        self.frame: FormationFrame | None = None  # set by the offboard controller: the EKF -> formation mapping
 
     # --- samples ------------------------------------------------------------------------------------
     def on_position(self, rx_s: float, boot_s: float, pos: tuple[float, ...], vel: tuple[float, ...]) -> bool:
@@ -132,8 +135,15 @@ class TelemetryMonitor:
         return len(q) / self.rate_window_s
 
     def fill(self, meas: Measurements, t_s: float) -> Measurements:
+        """The latest accepted state; the position mapped from the EKF's frame into the formation frame.
+
+        This is the one place the frame mapping is applied (:mod:`flightstack.frame`): ``pos_ned_m`` and
+        the checks above stay in the autopilot's own local frame, like its HOME_POSITION.
+        """
         meas.t_s = t_s
         meas.pos_ned_m[:] = self.pos_ned_m
+        if self.frame is not None:
+            meas.pos_ned_m += self.frame.offset_ned_m
         meas.vel_ned_m_s[:] = self.vel_ned_m_s
         meas.euler_rad[:] = self.euler_rad
         meas.omega_b_rad_s[:] = self.omega_b_rad_s

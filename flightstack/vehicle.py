@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flightstack import laws
+from flightstack.autopilot_response import AutopilotResponse
 from flightstack.loop_gains import Airframe, loop_gains, zoh
 from flightstack.peer import PeerLink
 from flightstack.trajectory import Trajectory
@@ -82,6 +83,8 @@ class FlightStack:
         self.nan_rejects = 0
         self.ude_xi_mask = np.ones(4)  # 0 for a channel whose loop the autopilot closes (no UDE there)
         self._ude_masked = False
+        self.response: AutopilotResponse | None = None  # the lag-aware UDE's autopilot model (offboard path)
+        self._delivered = np.zeros(4)
         # --- per-tick values, kept for telemetry ---
         self.xi = np.zeros(4)
         self.xi_dot = np.zeros(4)
@@ -151,6 +154,8 @@ class FlightStack:
         self.hold_xi[:] = self.xi
         self.f_hat_xi[:] = 0.0
         self.f_hat_eta[:] = 0.0
+        if self.response is not None:
+            self.response.reset()  # the autopilot was holding: nothing of ours in flight
         self.conv[0] = self.mass * self.g
         self.conv[1:] = self._eta
         if self.vehicle_id == 1:
@@ -183,6 +188,12 @@ class FlightStack:
         out[5:7] = self.f_hat_eta
         out[7:11] = self.xi_d  # vehicle 1: its global reference (psi = delta_d, x, y, z)
         out[11] = self.formation_size[0]
+
+    def use_autopilot_response(self, response: AutopilotResponse) -> None:
+        """Make the xi UDE lag-aware: compare the measured rate with what ``response`` says the autopilot
+        delivered of the commands (:mod:`flightstack.autopilot_response`), for the offboard path."""
+        self.response = response
+        response.reset()
 
     def close_by_autopilot(self, channel: int) -> None:
         """No UDE on xi channel ``channel`` (0 psi .. 3 z): the autopilot closes that loop itself (e.g.
@@ -230,6 +241,11 @@ class FlightStack:
         if self._ude_masked:
             self.f_hat_xi *= self.ude_xi_mask
             np.subtract(self.u_t + self.u_c, self.f_hat_xi, out=self.u_xi)
+        if self.response is not None and bool(np.isfinite(self.u_xi).all()):
+            # lag-aware UDE: integrate what the autopilot delivers of u (plus f_hat), not u itself:
+            # robust_input added (u + f_hat) dt, so add (delivered - u) dt
+            self.response.step(self.u_xi, self.xi_dot[1:], self._delivered)
+            self.ude_xi_int += (self._delivered - self.u_xi) * self.dt_pos_s
         laws.command_conversion(
             self.u_xi, self._euler, self.mass, self.g, self.thrust_min, self.thrust_max, self.max_tilt, self.conv
         )

@@ -13,6 +13,23 @@ AUTOPILOTS = ("px4", "ardupilot")
 THRUST_MEANINGS = ("climb_rate", "thrust")
 MIN_SETPOINT_HZ = 50.0  # the issue's floor; PX4 itself needs > 2 Hz
 TELEMETRY_STREAMS = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION")
+FRAME_SOURCES = ("mocap", "gps")  # [frame] source: one shared external frame, or per-vehicle GPS EKF origins
+FRAME_GATES = ("enforce", "warn")  # [frame] gate: refuse to engage on a poor frame, or only warn (research runs)
+FORMATION_ORIGIN_VEHICLE1 = "vehicle1"  # [frame] formation_origin: vehicle 1's EKF origin (else [lat, lon, alt])
+
+
+@dataclass(frozen=True)
+class FrameConfig:
+    """``[frame]``: which frame the two vehicles' positions share and how good it must be (docs/offboard.md)."""
+
+    source: str = "mocap"
+    mocap_accuracy_m: float = 0.005  # per vehicle, each axis: the declared accuracy of the shared frame
+    formation_origin: tuple[float, float, float] | None = None  # lat deg, lon deg, alt m; None: vehicle 1's origin
+    max_relative_error_fraction: float = 0.05  # of the gate length (flightstack.frame.gate_length_m)
+    gate: str = "enforce"
+    accuracy_timeout_s: float = 3.0  # gps: an accuracy report older than this is no accuracy
+    accuracy_stream_hz: float = 2.0  # gps: ESTIMATOR_STATUS and GPS_RAW_INT requested at this rate
+    origin_tolerance_m: float = 0.01  # two origins (or one origin re-sent) this close are the same point
 
 
 @dataclass(frozen=True)
@@ -33,6 +50,9 @@ class OffboardConfig:
     mode_retry_s: float = 1.0
     mode_attempts: int = 5
     min_engage_height_m: float = 0.5
+    takeoff_height_m: float = 2.5
+    takeoff_tolerance_m: float = 0.3
+    takeoff_settled_m_s: float = 0.3
     tilt_max_rad: float = math.radians(35.0)
     thrust_min: float = 0.12
     thrust_max: float = 0.9
@@ -49,6 +69,7 @@ class OffboardConfig:
     px4_loss_actions: tuple[int, ...] = (0, 5)
     ardupilot_guid_timeout_max_s: float = 3.0
     hover_thrust_tolerance: float = 0.08
+    frame: FrameConfig = FrameConfig()
     source: str = field(default="", compare=False)  # the file it was loaded from ("" when built in code)
 
     def position_gains(self, gains: Gains) -> Gains:
@@ -89,6 +110,8 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
     loop = root.table("position_loop")
     mode, lim, thr, ap = root.table("mode"), root.table("limits"), root.table("thrust"), root.table("ardupilot")
     chk = root.table("autopilot_checks")
+    frame_t = root.table("frame")
+    frame = _frame(frame_t)
     actions = chk.numbers("px4_loss_actions")
     if any(a != int(a) or not 0 <= a <= 255 for a in actions):
         raise chk.error("px4_loss_actions", f"must be a non-empty list of COM_OBL_RC_ACT values, got {actions!r}")
@@ -121,6 +144,9 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
         mode_retry_s=mode.number("mode_retry_s", gt=0),
         mode_attempts=int(attempts),
         min_engage_height_m=mode.number("min_engage_height_m", ge=0, le=100),
+        takeoff_height_m=mode.number("takeoff_height_m", gt=0, le=100),
+        takeoff_tolerance_m=mode.number("takeoff_tolerance_m", gt=0, le=10),
+        takeoff_settled_m_s=mode.number("takeoff_settled_m_s", gt=0, le=10),
         tilt_max_rad=math.radians(lim.number("MPC_TILTMAX_AIR", gt=0, le=89)),
         thrust_min=lim.number("MPC_THR_MIN", ge=0, lt=1),
         thrust_max=lim.number("MPC_THR_MAX", gt=0, le=1),
@@ -137,12 +163,44 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
         px4_loss_actions=tuple(int(a) for a in actions),
         ardupilot_guid_timeout_max_s=chk.number("ardupilot_guid_timeout_max_s", gt=0, le=60),
         hover_thrust_tolerance=chk.number("hover_thrust_tolerance", gt=0, lt=1),
+        frame=frame,
         source=str(path),
     )
-    for t in (root, link, loop, tel, peer, gcs, mode, lim, thr, ap, chk):
+    for t in (root, link, loop, tel, peer, gcs, mode, lim, thr, ap, chk, frame_t):
         t.done()
+    if cfg.takeoff_height_m - cfg.takeoff_tolerance_m < cfg.min_engage_height_m:
+        raise ConfigError(path, "mode.takeoff_height_m", "minus takeoff_tolerance_m must reach min_engage_height_m")
     if cfg.thrust_min >= cfg.thrust_max:
         raise ConfigError(path, "limits.MPC_THR_MIN", f"must be below MPC_THR_MAX ({cfg.thrust_max:g})")
     if cfg.hover_thrust is not None and not cfg.thrust_min < cfg.hover_thrust < cfg.thrust_max:
         raise ConfigError(path, "thrust.hover_thrust", "must lie between MPC_THR_MIN and MPC_THR_MAX")
     return cfg
+
+
+def _frame(t: Table) -> FrameConfig:
+    """``[frame]``, validated: the source, the gate, and the formation origin ("vehicle1" or [lat, lon, alt])."""
+    origin_raw = t.raw("formation_origin")
+    origin: tuple[float, float, float] | None
+    if origin_raw == FORMATION_ORIGIN_VEHICLE1:
+        origin = None
+    elif isinstance(origin_raw, list):
+        lat, lon, alt = t.vector("formation_origin", 3)
+        if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0 and -1000.0 <= alt <= 10000.0):
+            raise t.error(
+                "formation_origin", f"must be [lat deg (-90, 90), lon deg [-180, 180], alt m], got {origin_raw!r}"
+            )
+        origin = (lat, lon, alt)
+    else:
+        raise t.error(
+            "formation_origin", f'must be "{FORMATION_ORIGIN_VEHICLE1}" or [lat, lon, alt], got {origin_raw!r}'
+        )
+    return FrameConfig(
+        source=t.string("source", choices=FRAME_SOURCES),
+        mocap_accuracy_m=t.number("mocap_accuracy_m", gt=0, le=10),
+        formation_origin=origin,
+        max_relative_error_fraction=t.number("max_relative_error_fraction", gt=0, le=1),
+        gate=t.string("gate", choices=FRAME_GATES),
+        accuracy_timeout_s=t.number("accuracy_timeout_s", gt=0, le=60),
+        accuracy_stream_hz=t.number("accuracy_stream_hz", gt=0, le=50),
+        origin_tolerance_m=t.number("origin_tolerance_m", gt=0, le=10),
+    )

@@ -19,6 +19,13 @@ STATUS_ARMED = 2  # its vehicle reports armed
 STATUS_ENGAGED = 4  # its vehicle is in OFFBOARD (GUIDED_NOGPS) following this controller
 STATUS_HANDED_BACK = 8  # it gave its vehicle back to the autopilot's hold: the formation must stop
 
+# PeerPacket.frame_kind: the frame its positions (xi[1:4]) are in (flightstack.frame, docs/offboard.md)
+FRAME_UNKNOWN = 0  # not known yet (or a stack with no frame: SITL, in-process): never engage on it
+FRAME_MOCAP = 1  # the shared external frame of [frame] source = "mocap"
+FRAME_GPS = 2  # NED about the formation origin frame_origin (lat, lon, alt) of [frame] source = "gps"
+FRAME_KINDS = (FRAME_UNKNOWN, FRAME_MOCAP, FRAME_GPS)
+ACCURACY_UNKNOWN_M = 1e6  # frame_accuracy_m of a sender that has no accuracy report: fails any gate
+
 
 @dataclass
 class PeerPacket:
@@ -32,6 +39,9 @@ class PeerPacket:
     u_t: np.ndarray = field(default_factory=lambda: np.zeros(4))  # tracking term u_it (42)/(44)
     formation_size: np.ndarray = field(default_factory=lambda: np.zeros(3))  # L_d, L_d', L_d''
     status: int = 0  # STATUS_* bits of an offboard controller (0 from the SITL and in-process stacks)
+    frame_kind: int = FRAME_UNKNOWN  # FRAME_*: the frame of xi's positions
+    frame_origin: np.ndarray = field(default_factory=lambda: np.zeros(3))  # FRAME_GPS: lat deg, lon deg, alt m
+    frame_accuracy_m: np.ndarray = field(default_factory=lambda: np.zeros(2))  # sender's position accuracy h, v
 
     def copy_from(self, other: PeerPacket) -> None:
         """Copy into this preallocated packet (no allocation)."""
@@ -43,9 +53,27 @@ class PeerPacket:
         self.u_t[:] = other.u_t
         self.formation_size[:] = other.formation_size
         self.status = other.status
+        self.frame_kind = other.frame_kind
+        self.frame_origin[:] = other.frame_origin
+        self.frame_accuracy_m[:] = other.frame_accuracy_m
 
     def is_valid(self) -> bool:
-        """Finite numbers and a known sender: a packet that fails is never used."""
+        """Finite numbers, a known sender and a well-formed frame: a packet that fails is never used."""
         if self.vehicle_id not in (1, 2) or not math.isfinite(self.t_s):
             return False
-        return all_finite(self.xi, self.xi_dot, self.u_t, self.formation_size)
+        if not all_finite(self.xi, self.xi_dot, self.u_t, self.formation_size):
+            return False
+        if not all_finite(self.frame_origin, self.frame_accuracy_m, self.frame_origin, self.frame_accuracy_m):
+            return False
+        return frame_problem(self.frame_kind, self.frame_origin, self.frame_accuracy_m) == ""
+
+
+def frame_problem(kind: int, origin: np.ndarray | tuple[float, ...], accuracy_m: np.ndarray | tuple[float, ...]) -> str:
+    """Why a packet's frame fields are malformed ("" if they are well formed); their values are finite."""
+    if kind not in FRAME_KINDS:
+        return f"frame kind {kind}"
+    if accuracy_m[0] < 0.0 or accuracy_m[1] < 0.0:
+        return f"negative accuracy {accuracy_m[0]}, {accuracy_m[1]}"
+    if kind == FRAME_GPS and not (-90.0 < origin[0] < 90.0 and -180.0 <= origin[1] <= 180.0):
+        return f"origin latitude {origin[0]} or longitude {origin[1]} out of range"
+    return ""

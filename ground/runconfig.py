@@ -1,4 +1,5 @@
-"""Everything one run needs, loaded together: scenario, vehicle, gains, SITL settings."""
+"""Everything one run needs, loaded together: scenario, vehicle, gains (the paper's and the offboard
+path's), SITL settings."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from pathlib import Path
 
 from ground.config import Gains, VehicleParams, load_gains, load_vehicle
 from ground.config_file import CONFIG_DIR
+from ground.offboard_gains import OffboardGains, load_offboard_gains
 from ground.scenario import Scenario, load_scenario
 from ground.sitl_config import SitlConfig, load_sitl
 
@@ -17,6 +19,7 @@ class RunConfigs:
     vehicle: VehicleParams
     gains: Gains
     sitl: SitlConfig
+    offboard_gains: OffboardGains  # the x, y, z gains when an autopilot's attitude loop flies the setpoints
 
 
 def load_run_configs(
@@ -25,7 +28,9 @@ def load_run_configs(
     duration_s: float | None = None,
     epsilon: float | None = None,
 ) -> RunConfigs:
-    """Load the four config files (from ``config_dir`` or the repo's configs/) with CLI overrides."""
+    """Load the config files (from ``config_dir`` or the repo's configs/) with CLI overrides.
+
+    sitl.toml and offboard_gains.toml fall back to the repo's when ``config_dir`` has none."""
     base = Path(config_dir) if config_dir else CONFIG_DIR
     name = scenario
     candidate = base / "scenarios" / f"{scenario}.toml"
@@ -39,7 +44,9 @@ def load_run_configs(
         gains = gains.with_epsilon(epsilon)
     sitl_path = base / "sitl.toml"
     sitl = load_sitl(sitl_path if sitl_path.is_file() else None)
-    return RunConfigs(sc, load_vehicle(base / "vehicle.toml"), gains, sitl)
+    og_path = base / "offboard_gains.toml"
+    og = load_offboard_gains(og_path if og_path.is_file() else None)
+    return RunConfigs(sc, load_vehicle(base / "vehicle.toml"), gains, sitl, og)
 
 
 PORTS_HELP = (

@@ -70,6 +70,17 @@ class Dialect:
         """The number a PARAM_VALUE holds, decoded the way this autopilot encodes it."""
         return decode_param_value(value, param_type, self.params_bytewise)
 
+    def takeoff_params(self, home_alt_amsl_m: float, height_m: float) -> tuple[float, ...]:
+        """MAV_CMD_NAV_TAKEOFF param1..7: straight up to ``height_m`` above home, here (lat/lon NaN: current).
+
+        PX4 takes param7 as an altitude AMSL (AUTO.TAKEOFF, then AUTO.LOITER there); ArduPilot as metres
+        above home, and only in GUIDED mode.
+        """
+        if self.name == "px4":
+            nan = math.nan
+            return 0.0, 0.0, 0.0, nan, nan, nan, home_alt_amsl_m + height_m
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, height_m
+
     def is_offboard(self, custom_mode: int) -> bool:
         if self.name == "px4":
             return px4_main_sub(custom_mode)[0] == PX4_MAIN_MODE_OFFBOARD

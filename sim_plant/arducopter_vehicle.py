@@ -47,11 +47,14 @@ class ArduCopterVehicle(Px4Vehicle):
     """A Px4Vehicle with ArduCopter's modes, setpoint rules and thrust meanings (module docstring)."""
 
     AUTOPILOT = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    SENDS_ESTIMATOR_STATUS = False  # ArduPilot reports EKF_STATUS_REPORT; the accuracy comes from GPS_RAW_INT
     PARAMS_BYTEWISE = False  # ArduPilot sends the number itself (C cast)
     BOOT_MODE = LOITER
     OFFBOARD_MODE = GUIDED_NOGPS
     HOLD_MODES = (LOITER, BRAKE)
     MODE_NAMES = MODE_NAMES
+    # AC_AttitudeControl's structure and stock gains (sim_plant/ardupilot_attitude_control.py)
+    ATTITUDE_CONTROL = "ardupilot"
 
     def __init__(self, *args: object, guid_options: int = 0, climb_up_m_s: float = 2.5,
                  climb_down_m_s: float = 1.5, **kwargs: object) -> None:  # fmt: skip

@@ -5,16 +5,24 @@ this decides *how*: per attitude tick it reads the plant's state (perfect, like 
 capture) and returns the four motor commands.
 
 * ``fly_attitude(euler_d, thrust_n)``: follow an attitude setpoint (roll and pitch limited to the
-  tilt limit, yaw by a PD on the yaw error) at a collective thrust, through the project's own
-  attitude loop :func:`flightstack.laws.attitude_step` (command filter, PD + UDE, mixer) exactly as
-  ``FlightStack`` calls it. The position UDE keeps estimating meanwhile (from the acceleration the
-  thrust and the attitude imply), so a failsafe hold starts already compensating the cable pull.
+  tilt limit) at a collective thrust through the autopilot's own attitude controller:
+  ``autopilot="px4"`` PX4 v1.16's attitude + rate control, allocation and motor lag
+  (:class:`~sim_plant.px4_attitude_control.Px4AttitudeControl`, stock gains, the receipt delay
+  real PX4 shows); ``"ardupilot"`` ArduCopter's input shaping, angle P and rate PID
+  (:class:`~sim_plant.ardupilot_attitude_control.ArduCopterAttitudeControl`); ``"legacy"`` the
+  project's own attitude loop :func:`flightstack.laws.attitude_step` (command filter, PD + UDE,
+  mixer) exactly as ``FlightStack`` calls it, which is much faster than PX4 (docs/px4.md) and kept
+  only to compare. The position UDE keeps estimating meanwhile (from the acceleration the thrust
+  and the attitude imply), so a failsafe hold starts already compensating the cable pull.
 * ``hold()``: hold the position and yaw captured by ``capture_hold`` with the paper's
   single-vehicle law and a constant reference (``tracking_term`` + ``robust_input`` (PD + UDE) +
-  ``command_conversion``), then the same attitude loop.
+  ``command_conversion``); its thrust and tilt, with the held yaw, are then flown through the same
+  autopilot attitude controller (without the MAVLink receipt delay: PX4's own position loop makes
+  that setpoint), as real PX4 flies its position loop's attitude setpoints. Legacy: the project's
+  attitude loop, as before.
 
-Constants come from the flight stack's configs (:func:`flightstack.loop_gains.loop_gains`), so the
-vehicle flies as the full stack would. A non-finite state leaves the motors as they were.
+Constants come from the flight stack's configs (:func:`flightstack.loop_gains.loop_gains`) and
+``configs/autopilot_attitude.toml``. A non-finite state leaves the motors as they were.
 """
 
 from __future__ import annotations
@@ -25,17 +33,49 @@ import numpy as np
 
 from flightstack import laws
 from flightstack.loop_gains import Airframe, loop_gains
+from ground.autopilot_attitude import (
+    ArduCopterAttitudeParams,
+    Px4AttitudeParams,
+    load_ardupilot_attitude,
+    load_px4_attitude,
+)
 from ground.config import Gains, VehicleParams
+from ground.kinematics import quat_from_euler
+from sim_plant.ardupilot_attitude_control import ArduCopterAttitudeControl
 from sim_plant.plant import Plant
+from sim_plant.px4_attitude_control import Px4AttitudeControl
+
+AUTOPILOTS = ("px4", "ardupilot", "legacy")
 
 
 class OnboardController:
     """Vehicle ``index`` of ``plant``: its attitude loop and position hold (module docstring)."""
 
-    def __init__(self, plant: Plant, index: int, vehicle_params: VehicleParams, gains: Gains) -> None:
+    def __init__(
+        self,
+        plant: Plant,
+        index: int,
+        vehicle_params: VehicleParams,
+        gains: Gains,
+        autopilot: str = "px4",
+        attitude_params: Px4AttitudeParams | ArduCopterAttitudeParams | None = None,
+    ) -> None:
+        if autopilot not in AUTOPILOTS:
+            raise ValueError(f"autopilot must be one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
         self.plant = plant
         self.index = index
+        self.autopilot = autopilot
         self.dt_s = 1.0 / gains.attitude_hz
+        self.att: Px4AttitudeControl | ArduCopterAttitudeControl | None = None
+        if autopilot == "px4":
+            p4 = attitude_params if isinstance(attitude_params, Px4AttitudeParams) else load_px4_attitude()
+            if abs(p4.loop_rate_hz - gains.attitude_hz) > 1e-9:
+                raise ValueError(f"PX4 loop_rate_hz {p4.loop_rate_hz:g} must equal the vehicle tick "
+                                 f"(gains attitude_hz {gains.attitude_hz:g})")  # fmt: skip
+            self.att = Px4AttitudeControl(p4, vehicle_params)
+        elif autopilot == "ardupilot":
+            pa = attitude_params if isinstance(attitude_params, ArduCopterAttitudeParams) else load_ardupilot_attitude()
+            self.att = ArduCopterAttitudeControl(pa, vehicle_params, gains.attitude_hz)
         af = Airframe.of(vehicle_params)
         self.mass, self.g, self.inertia, self.alloc_inv = af.mass_kg, af.gravity_m_s2, af.inertia, af.alloc_inv
         self.rotor_thrust_max, self.ideal = af.rotor_thrust_max_n, af.ideal
@@ -100,6 +140,11 @@ class OnboardController:
         self.ude_xi_rate0[:] = self.xi_dot
         self.ude_xi_int[:] = 0.0
         self.f_hat_xi[:] = 0.0
+        if self.att is not None:
+            q = quat_from_euler(*map(float, self.euler_rad))
+            hover = self.mass * self.g / self.max_thrust_n
+            self.att.reset((float(self.omega_b_rad_s[0]), float(self.omega_b_rad_s[1]), float(self.omega_b_rad_s[2])),
+                           q, hover)  # fmt: skip
 
     def fly_attitude(self, euler_d: np.ndarray, thrust_n: float) -> bool:
         """Follow (roll, pitch, yaw) setpoint ``euler_d`` at collective ``thrust_n``; False if the mixer refused."""
@@ -110,6 +155,8 @@ class OnboardController:
         self.conv[0] = thrust_n
         self.conv[1], self.conv[2] = phi_d, theta_d
         self._track_disturbance(thrust_n, u_psi)
+        if self.att is not None:
+            return self._autopilot_attitude(phi_d, theta_d, float(euler_d[2]), thrust_n, delayed=True)
         return self._attitude(u_psi)
 
     def hold(self) -> bool:
@@ -125,7 +172,20 @@ class OnboardController:
             self.u_xi, self.euler_rad, self.mass, self.g, self.thrust_min_n, self.thrust_max_n, self.max_tilt,
             self.conv,
         )  # fmt: skip
+        if self.att is not None:
+            return self._autopilot_attitude(float(self.conv[1]), float(self.conv[2]), float(self.hold_xi[0]),
+                                            float(self.conv[0]), delayed=False)  # fmt: skip
         return self._attitude(float(self.u_xi[0]))
+
+    def _autopilot_attitude(self, phi_d: float, theta_d: float, psi_d: float, thrust_n: float, delayed: bool) -> bool:
+        """Fly the attitude setpoint through the autopilot's controller; the motors from its outputs."""
+        assert self.att is not None
+        q = quat_from_euler(float(self.euler_rad[0]), float(self.euler_rad[1]), float(self.euler_rad[2]))
+        w = (float(self.omega_b_rad_s[0]), float(self.omega_b_rad_s[1]), float(self.omega_b_rad_s[2]))
+        if not self.att.update(q, w, quat_from_euler(phi_d, theta_d, psi_d), thrust_n / self.max_thrust_n, delayed):
+            return False
+        self.att.plant_commands(self.motors)
+        return True
 
     def _attitude(self, u_psi: float) -> bool:
         self._eta_d[:] = self.conv[1:]

@@ -25,7 +25,9 @@ PX4 semantics mirrored (see the PX4 user guide, "Offboard Mode", and commander's
 * Arming: MAV_CMD_COMPONENT_ARM_DISARM (400), param1 1/0. The plant has no ground, so the vehicle
   is always "in air": like PX4 in flight, a disarm needs param2 = 21196 (force). Disarmed: motors 0.
 * In OFFBOARD the attitude controller follows ``q`` (roll and pitch limited to the tilt limit, yaw
-  from ``q``) and the collective thrust ``thrust * max_thrust``. Body rates are never followed
+  from ``q``) through PX4 v1.16's attitude + rate control at stock gains
+  (:mod:`sim_plant.px4_attitude_control`; measured against real PX4 in docs/px4.md) and the
+  collective thrust ``thrust * max_thrust``. Body rates are never followed
   (accepted and ignored whatever type_mask bits 1/2/4 say); with type_mask bit 128 (ignore
   attitude) the previous attitude setpoint is kept.
 * Telemetry by simulated time (``STREAMS_HZ``, HEARTBEAT at 1 Hz), changed with
@@ -37,6 +39,9 @@ PX4 semantics mirrored (see the PX4 user guide, "Offboard Mode", and commander's
   answers MAV_CMD_DO_GRIPPER (211) param2 0 (release) by opening it and ACCEPTED (again ACCEPTED
   once open: the hook stays open); grab (param2 1) is DENIED, since no payload can be re-hooked in
   flight. A vehicle without the hook answers UNSUPPORTED (PX4 with no gripper configured).
+* The estimate (:mod:`sim_plant.sim_estimate`, configs/sim_estimate.toml): LOCAL_POSITION_NED and
+  HOME_POSITION in the vehicle's own EKF frame, with its errors; ESTIMATOR_STATUS (accuracies) and,
+  with ``source = "gps"``, GPS_GLOBAL_ORIGIN and GPS_RAW_INT as PX4 reports them outdoors.
 * SYS_STATUS sensor bits as PX4 on an external position source: gyro, accel, mag, vision position,
   AHRS, the controllers and motor outputs present/enabled/healthy, PREARM_CHECK healthy (armable); no
   GPS, no RC. MAVSDK's ``Telemetry.health`` is built from these bits.
@@ -64,6 +69,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from ground.config import Gains, VehicleParams
 from ground.kinematics import euler_from_quat, quat_from_euler
+from ground.sim_estimate_config import SimEstimateConfig
 from mavlink_bridge.autopilot import encode_param_value
 from mavlink_bridge.modes import (
     PX4_AUTO_SUB_MODE_LOITER,
@@ -78,6 +84,7 @@ from mavlink_bridge.server.component import UINT16_MAX, Address, ServerComponent
 from mavlink_bridge.server.endpoint import LastSender
 from sim_plant.onboard_controller import OnboardController
 from sim_plant.plant import Plant
+from sim_plant.sim_estimate import ESTIMATOR_HEALTHY_FLAGS, EstimateModel
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +106,9 @@ QUAT_MAX_NORM = 1.5
 
 # --- telemetry ---------------------------------------------------------------------------------------
 STREAMS_HZ = {"LOCAL_POSITION_NED": 50.0, "ATTITUDE_QUATERNION": 50.0, "ATTITUDE": 50.0, "SYS_STATUS": 1.0}
+# the estimate's quality (sim_plant.sim_estimate): off until an offboard controller asks for them
+ESTIMATE_STREAMS_HZ = {"ESTIMATOR_STATUS": 0.0}
+GPS_STREAMS_HZ = {"GPS_RAW_INT": 0.0}
 # SYS_STATUS sensor bits: what PX4 reports for a vehicle on an external position source (mocap: vision
 # position; no GPS, no RC). MAVSDK's Telemetry.health reads them (gyro/accel/mag calibration, local position
 # from VISION_POSITION, is_armable from PREARM_CHECK); all zero, it reports an unarmable vehicle without position.
@@ -130,11 +140,14 @@ class Px4Vehicle(ServerOwner):
     """
 
     AUTOPILOT = mavlink.MAV_AUTOPILOT_PX4
+    SENDS_ESTIMATOR_STATUS = True  # PX4 does; ArduPilot sends EKF_STATUS_REPORT instead
     PARAMS_BYTEWISE = True  # PX4 puts an INT32 parameter's bits in PARAM_VALUE's float
     BOOT_MODE = CUSTOM_MODE_POSCTL
     OFFBOARD_MODE = CUSTOM_MODE_OFFBOARD  # the mode that follows SET_ATTITUDE_TARGET
     HOLD_MODES: tuple[int, ...] = HOLD_MODES
     MODE_NAMES = {CUSTOM_MODE_POSCTL: "POSCTL", CUSTOM_MODE_HOLD: "AUTO.LOITER", CUSTOM_MODE_OFFBOARD: "OFFBOARD"}
+    # whose attitude loop flies the setpoints (OnboardController, configs/autopilot_attitude.toml)
+    ATTITUDE_CONTROL = "px4"
 
     def __init__(
         self,
@@ -147,6 +160,7 @@ class Px4Vehicle(ServerOwner):
         remote: Address | None = None,
         com_of_loss_t_s: float = COM_OF_LOSS_T_DEFAULT_S,
         release_hook: Callable[[], None] | None = None,
+        estimate: SimEstimateConfig | None = None,
     ) -> None:
         if index not in (0, 1):
             raise ValueError(f"index must be 0 or 1, got {index}")
@@ -156,13 +170,17 @@ class Px4Vehicle(ServerOwner):
         self.com_of_loss_t_s = float(com_of_loss_t_s)
         self.release_hook = release_hook  # opens the Y cable's hook (None: no gripper on this vehicle)
         remote = ("127.0.0.1", 14540 + index) if remote is None else remote
+        est_cfg = estimate if estimate is not None else SimEstimateConfig()  # default: the plant's frame, exact
+        gps = est_cfg.source == "gps"
+        streams = {**STREAMS_HZ, **(ESTIMATE_STREAMS_HZ if self.SENDS_ESTIMATOR_STATUS else {}),
+                   **(GPS_STREAMS_HZ if gps else {})}  # fmt: skip
         self.server = ServerComponent(
             sysid, COMPID, bind, LastSender(remote), autopilot=self.AUTOPILOT, capabilities=CAPABILITIES,
-            streams_hz=STREAMS_HZ, extra_stats=VEHICLE_STATS, interval_refused=mavlink.MAV_RESULT_FAILED,
+            streams_hz=streams, extra_stats=VEHICLE_STATS, interval_refused=mavlink.MAV_RESULT_FAILED,
             name=f"vehicle {sysid}",
         )  # fmt: skip
         self.stats = self.server.stats
-        self.ctl = OnboardController(plant, index, vehicle_params, gains)
+        self.ctl = OnboardController(plant, index, vehicle_params, gains, autopilot=self.ATTITUDE_CONTROL)
         srv = self.server
         srv.custom_mode = self.BOOT_MODE
         srv.producers.update({
@@ -173,6 +191,12 @@ class Px4Vehicle(ServerOwner):
             mavlink.MAVLINK_MSG_ID_HOME_POSITION: lambda: [self._home_position()],
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: lambda: [self._extended_sys_state()],
         })  # fmt: skip
+        self.estimate = EstimateModel(est_cfg, index, self.ctl.pos_ned_m)
+        if self.SENDS_ESTIMATOR_STATUS:
+            srv.producers[mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS] = lambda: [self._estimator_status()]
+        if gps:  # no GPS, no GPS_GLOBAL_ORIGIN (PX4 on vision alone has no global origin unless one is set)
+            srv.producers[mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN] = lambda: [self._gps_global_origin()]
+            srv.producers[mavlink.MAVLINK_MSG_ID_GPS_RAW_INT] = lambda: [self._gps_raw_int()]
         srv.commands.on(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, lambda p, a: self._cmd_arm_disarm(p))
         srv.commands.on(mavlink.MAV_CMD_DO_SET_MODE, lambda p, a: self._cmd_set_mode(p))
         srv.commands.on(mavlink.MAV_CMD_DO_GRIPPER, lambda p, a: self._cmd_gripper(p))
@@ -369,7 +393,9 @@ class Px4Vehicle(ServerOwner):
 
     # --- telemetry --------------------------------------------------------------------------------------
     def _local_position(self) -> mavlink.MAVLink_local_position_ned_message:
-        p, v = self.ctl.pos_ned_m, self.ctl.vel_ned_m_s
+        """The estimate in the vehicle's own EKF frame (sim_plant.sim_estimate: its origin and its errors)."""
+        self.estimate.advance_to(self.now_s)
+        p, v = self.estimate.local_ned_m(self.ctl.pos_ned_m), self.ctl.vel_ned_m_s
         return mavlink.MAVLink_local_position_ned_message(self.server.time_boot_ms(), *map(float, p), *map(float, v))
 
     def _attitude_quaternion(self) -> mavlink.MAVLink_attitude_quaternion_message:
@@ -390,10 +416,43 @@ class Px4Vehicle(ServerOwner):
                                                   min(bad, UINT16_MAX), 0, 0, 0, 0)  # fmt: skip
 
     def _home_position(self) -> mavlink.MAVLink_home_position_message:
-        """Home: on the ground below the start, in the local frame (no GPS: latitude/longitude 0, as PX4 with mocap)."""
-        x, y, z = map(float, self.home_ned_m)
-        return mavlink.MAVLink_home_position_message(0, 0, 0, x, y, z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
-                                                     int(self.now_s * US_PER_S))  # fmt: skip
+        """Home: on the ground below the start, in the local frame; with GPS also its lat/lon/alt (the EKF's
+        belief: its origin's fix carried the GPS error), without (mocap) latitude/longitude 0, as PX4."""
+        est = self.estimate
+        local = est.home_local_ned_m(self.home_ned_m)
+        lat_e7 = lon_e7 = alt_mm = 0
+        if est.gps:
+            lat, lon, alt = est.geodetic_of_local(local)
+            lat_e7, lon_e7, alt_mm = round(lat * 1e7), round(lon * 1e7), round(alt * 1e3)
+        x, y, z = map(float, local)
+        return mavlink.MAVLink_home_position_message(lat_e7, lon_e7, alt_mm, x, y, z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0,
+                                                     0.0, int(self.now_s * US_PER_S))  # fmt: skip
+
+    def _gps_global_origin(self) -> mavlink.MAVLink_gps_global_origin_message:
+        """The EKF origin: where the vehicle's first GPS fix put it (sim_plant.sim_estimate)."""
+        lat, lon, alt = self.estimate.origin_geodetic
+        return mavlink.MAVLink_gps_global_origin_message(round(lat * 1e7), round(lon * 1e7), round(alt * 1e3),
+                                                         int(self.now_s * US_PER_S))  # fmt: skip
+
+    def _gps_raw_int(self) -> mavlink.MAVLink_gps_raw_int_message:
+        """The receiver's fix at the estimate (the GPS error is the estimate's bias); eph/epv are dilutions x 100."""
+        est, cfg = self.estimate, self.estimate.cfg
+        est.advance_to(self.now_s)
+        lat, lon, alt = est.geodetic_of_local(est.local_ned_m(self.ctl.pos_ned_m))
+        v = self.ctl.vel_ned_m_s
+        vel_cm_s = min(int(round(100.0 * math.hypot(float(v[0]), float(v[1])))), UINT16_MAX - 1)
+        return mavlink.MAVLink_gps_raw_int_message(
+            int(self.now_s * US_PER_S), cfg.gps_fix_type, round(lat * 1e7), round(lon * 1e7), round(alt * 1e3),
+            80, 120, vel_cm_s, UINT16_MAX, cfg.gps_satellites, round(alt * 1e3),
+            round(est.h_acc_m * 1e3), round(est.v_acc_m * 1e3), 30, 0, 0,
+        )  # fmt: skip
+
+    def _estimator_status(self) -> mavlink.MAVLink_estimator_status_message:
+        """The EKF's view of its position: healthy, absolute, with the estimate model's accuracies."""
+        est = self.estimate
+        flags = ESTIMATOR_HEALTHY_FLAGS if self.ctl.measured else 0
+        return mavlink.MAVLink_estimator_status_message(int(self.now_s * US_PER_S), flags, 0.1, 0.1, 0.1, 0.1, 0.0,
+                                                        0.0, est.h_acc_m, est.v_acc_m)  # fmt: skip
 
     def _extended_sys_state(self) -> mavlink.MAVLink_extended_sys_state_message:
         landed = mavlink.MAV_LANDED_STATE_IN_AIR if self.armed else mavlink.MAV_LANDED_STATE_ON_GROUND

@@ -28,6 +28,7 @@ import numpy as np
 from ground.config import Gains, VehicleParams
 from ground.log_rows import PLANT_ROW
 from ground.scenario import Scenario
+from ground.sim_estimate_config import SimEstimateConfig
 from ground.sitl_config import SitlConfig
 from sim_plant.arducopter_vehicle import ArduCopterVehicle
 from sim_plant.plant import Plant, PlantFault
@@ -63,6 +64,7 @@ class VehicleModeServer:
         com_of_loss_t_s: float = 1.0,
         max_duration_s: float | None = None,
         ardupilot: ArduPilotParams | None = None,
+        estimate: SimEstimateConfig | None = None,
     ) -> None:
         if not (math.isfinite(speed) and speed > 0):
             raise ValueError(f"speed must be > 0, got {speed}")
@@ -83,6 +85,7 @@ class VehicleModeServer:
             for i in (0, 1):
                 where: dict[str, object] = {"bind": (host, sitl.api_local_ports[i]),
                                             "remote": (host, sitl.api_remote_ports[i])}  # fmt: skip
+                where["estimate"] = estimate  # the vehicle's own EKF frame and errors (sim_plant.sim_estimate)
                 if i == sitl.release_hook_vehicle - 1:
                     where["release_hook"] = lambda i=i: self._release(i)
                 if ardupilot is None:

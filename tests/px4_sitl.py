@@ -37,7 +37,7 @@ import os
 import signal
 import subprocess
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -203,8 +203,14 @@ def stop_instance(proc: subprocess.Popen[bytes], instance: int, timeout_s: float
     return proc.returncode if proc.returncode is not None else -signal.SIGKILL
 
 
-def _start(root: Path, instance: int, work_dir: Path, stack: ExitStack) -> Px4Instance:
-    """Start instance ``instance`` in ``work_dir/px4_<instance>`` (connection first: no HEARTBEAT missed)."""
+def _start(
+    root: Path, instance: int, work_dir: Path, stack: ExitStack, boot_params: Mapping[str, float] | None = None
+) -> Px4Instance:
+    """Start instance ``instance`` in ``work_dir/px4_<instance>`` (connection first: no HEARTBEAT missed).
+
+    ``boot_params`` are set by PX4's rcS before any module starts (``PX4_PARAM_<name>``), for those
+    that need a reboot (EKF2_HGT_REF, EKF2_MAG_TYPE, ...) and SIH's home (SIH_LOC_LAT0/LON0/H0).
+    """
     if instance_running(instance):
         raise RuntimeError(f"a PX4 instance {instance} is already running ({lock_path(instance)} is locked)")
     folder = work_dir / f"px4_{instance}"
@@ -220,6 +226,8 @@ def _start(root: Path, instance: int, work_dir: Path, stack: ExitStack) -> Px4In
     mav.mav.robust_parsing = True
     env = {k: v for k, v in os.environ.items() if not k.startswith("PX4_")}  # no inherited speed factor etc.
     env.update(PX4_SIM_MODEL=SIM_MODEL, PX4_SIMULATOR="sihsim")
+    for name, value in (boot_params or {}).items():  # rcS: `param set <name> <value>` for each PX4_PARAM_<name>
+        env[f"PX4_PARAM_{name}"] = str(int(value)) if value == int(value) else repr(float(value))
     argv = [str(root / BUILD / "bin" / "px4"), "-i", str(instance), "-d", str(root / BUILD / "etc")]
     with log_path.open("wb") as out:
         proc = subprocess.Popen(argv, cwd=folder, env=env, stdin=subprocess.DEVNULL, stdout=out,
@@ -256,9 +264,17 @@ def _wait_ready(h: Px4Instance, t_start: float, timeout_s: float) -> None:
 
 @contextmanager
 def px4_sih(
-    n: int, work_dir: Path, *, params: dict[str, float] | None = None, timeout_s: float = 60.0
+    n: int,
+    work_dir: Path,
+    *,
+    params: dict[str, float] | None = None,
+    timeout_s: float = 60.0,
+    boot_params: Mapping[str, float] | Sequence[Mapping[str, float]] | None = None,
+    first: int = 0,
 ) -> Iterator[list[Px4Instance]]:
-    """Instances 0..n-1 of PX4 SIH, each ready (armable) and with ``params`` set and confirmed.
+    """Instances first..first+n-1 of PX4 SIH, each ready (armable) and with ``params`` set and confirmed.
+
+    ``boot_params`` (one mapping for all, or one per instance) are set at boot, before "ready".
 
     Yields one :class:`Px4Instance` per instance (system id = instance + 1). Whatever happens, on
     exit the connections are closed and the processes stopped by their own process groups. An
@@ -271,7 +287,10 @@ def px4_sih(
         raise ValueError(f"n must be >= 1, got {n}")
     with ExitStack() as stack:
         t_start = time.monotonic()
-        handles = [_start(root, i, Path(work_dir), stack) for i in range(n)]  # all boot together
+        per = [boot_params] * n if boot_params is None or isinstance(boot_params, Mapping) else list(boot_params)
+        if len(per) != n:
+            raise ValueError(f"boot_params: {len(per)} mappings for {n} instances")
+        handles = [_start(root, first + i, Path(work_dir), stack, per[i]) for i in range(n)]  # all boot together
         for h in handles:
             _wait_ready(h, t_start, timeout_s)
             for name, value in (params or {}).items():

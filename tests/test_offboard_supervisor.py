@@ -10,6 +10,7 @@ from flightstack.offboard_supervisor import (
     CMD_ARM,
     CMD_HOLD,
     CMD_OFFBOARD,
+    CMD_TAKEOFF,
     Actions,
     Inputs,
     OffboardSupervisor,
@@ -366,3 +367,37 @@ def test_engaged_without_peer_engaged_is_not_a_trip() -> None:
     acts = rig.run(2.0, peer_status=PEER_OK)
     assert rig.sup.phase == Phase.ENGAGED
     assert all(a.stream and not a.neutral_setpoint and a.commands == [] for a in acts)
+
+
+# --- take-off ------------------------------------------------------------------------------------
+def test_takeoff_requested_after_arming_and_engaged_only_once_at_height() -> None:
+    """--takeoff: arm, ask for the autopilot's take-off (retried until ACCEPTED), wait while it climbs,
+    then switch to OFFBOARD; never OFFBOARD while the take-off problem stands."""
+    rig = Rig()
+    climbing = dict(takeoff_requested=True, takeoff_problem="climbing to 2.5 m", height_problem="too low")
+    rig.run(2.5, **climbing)  # not accepted: the take-off is re-sent every retry_s
+    sent = rig.commands(CMD_TAKEOFF)
+    assert sent and sent[0] > 0.0  # only after arming
+    assert sent == pytest.approx([sent[0] + i * RETRY_S for i in range(len(sent))])
+    assert rig.commands(CMD_OFFBOARD) == []
+    t_acc = rig.t
+    rig.run(3.0, takeoff_accepted=True, **climbing)  # accepted, still climbing: no more commands
+    assert rig.commands(CMD_TAKEOFF, since_s=t_acc + DT) == []
+    assert rig.commands(CMD_OFFBOARD) == [] and rig.sup.phase == Phase.STREAMING
+    rig.run(1.0, takeoff_requested=True, takeoff_accepted=True)  # at height, steady
+    assert rig.sup.phase == Phase.ENGAGED
+
+
+def test_takeoff_never_accepted_stops_without_engaging() -> None:
+    rig = Rig()
+    rig.run(ATTEMPTS * RETRY_S + 1.0, takeoff_requested=True, takeoff_problem="climbing", height_problem="low")
+    assert len(rig.commands(CMD_TAKEOFF)) == ATTEMPTS
+    assert rig.sup.phase == Phase.HANDED_BACK and "take-off" in rig.sup.reason
+    assert rig.commands(CMD_OFFBOARD) == []
+
+
+def test_no_takeoff_command_when_already_at_height_or_not_requested() -> None:
+    for overrides in ({"takeoff_requested": True}, {"takeoff_problem": "climbing"}):
+        rig = Rig()
+        rig.run(3.0, **overrides)
+        assert rig.commands(CMD_TAKEOFF) == [] and rig.sup.phase == Phase.ENGAGED

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from ground.peer_packet import PeerPacket
+from ground.peer_packet import FRAME_GPS, FRAME_MOCAP, PeerPacket
 from zenoh_link.codec import MAGIC, PACKET_SIZE, REASONS, VERSION, PacketError, decode, encode
 
 FIELDS = ("xi", "xi_dot", "u_t", "formation_size")
@@ -49,8 +49,8 @@ def reason_of(data: bytes) -> str:
 
 def assert_same(a: PeerPacket, b: PeerPacket) -> None:
     assert (a.vehicle_id, a.seq, a.status) == (b.vehicle_id, b.seq, b.status)
-    assert a.t_s == b.t_s
-    for name in FIELDS:
+    assert a.t_s == b.t_s and a.frame_kind == b.frame_kind
+    for name in (*FIELDS, "frame_origin", "frame_accuracy_m"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
 
@@ -67,9 +67,15 @@ def test_layout_matches_the_docstring() -> None:
     p = sample_packet(vid=2, seq=-1)
     p.status = 0b1101
     data = encode(p)
-    assert PACKET_SIZE == 141
-    assert data[:2] == MAGIC and data[2] == VERSION == 2 and data[3] == 2
-    assert data[140] == 0b1101
+    p.frame_kind = FRAME_GPS
+    p.frame_origin[:] = (47.397742, 8.545594, 489.4)
+    p.frame_accuracy_m[:] = (0.012, 0.03)
+    data = encode(p)
+    assert PACKET_SIZE == 182
+    assert data[:2] == MAGIC and data[2] == VERSION == 3 and data[3] == 2
+    assert data[140] == 0b1101 and data[141] == FRAME_GPS
+    assert struct.unpack_from("<3d", data, 142) == tuple(p.frame_origin)
+    assert struct.unpack_from("<2d", data, 166) == tuple(p.frame_accuracy_m)
     assert struct.unpack_from("<q", data, 4)[0] == -1
     assert struct.unpack_from("<d", data, 12)[0] == p.t_s
     offsets = (20, 52, 84, 116)
@@ -99,7 +105,7 @@ def test_bad_magic_is_rejected(magic: bytes) -> None:
     assert reason_of(magic + encode(sample_packet())[2:]) == "bad_magic"
 
 
-@pytest.mark.parametrize("version", [0, 1, 3, 255])
+@pytest.mark.parametrize("version", [0, 1, 2, 4, 255])
 def test_wrong_version_is_rejected(version: int) -> None:
     data = bytearray(encode(sample_packet()))
     data[2] = version
@@ -154,3 +160,37 @@ def test_packet_error_is_a_value_error_with_reason() -> None:
     with pytest.raises(ValueError) as e:
         decode(b"")
     assert isinstance(e.value, PacketError) and e.value.reason == "truncated"
+
+
+def test_the_frame_fields_round_trip() -> None:
+    p = sample_packet()
+    p.frame_kind, p.frame_accuracy_m[:] = FRAME_MOCAP, (0.005, 0.005)
+    assert_same(decode(encode(p)), p)
+    p.frame_kind, p.frame_origin[:] = FRAME_GPS, (-33.9, 151.2, 12.5)
+    assert_same(decode(encode(p)), p)
+
+
+@pytest.mark.parametrize(
+    ("kind", "origin", "accuracy", "reason"),
+    [
+        (3, (0.0, 0.0, 0.0), (0.0, 0.0), "frame"),  # unknown frame kind
+        (FRAME_MOCAP, (0.0, 0.0, 0.0), (-0.01, 0.0), "frame"),  # a negative accuracy
+        (FRAME_GPS, (91.0, 8.5, 400.0), (0.5, 0.8), "frame"),  # an origin off the globe
+        (FRAME_GPS, (47.0, 181.0, 400.0), (0.5, 0.8), "frame"),
+        (FRAME_GPS, (47.0, 8.5, math.nan), (0.5, 0.8), "non_finite"),
+        (FRAME_GPS, (47.0, 8.5, 400.0), (math.inf, 0.8), "non_finite"),
+    ],
+)
+def test_a_bad_frame_is_rejected_and_leaves_the_last_packet(
+    kind: int, origin: tuple[float, ...], accuracy: tuple[float, ...], reason: str
+) -> None:
+    p = sample_packet()
+    p.frame_kind = kind
+    p.frame_origin[:] = origin
+    p.frame_accuracy_m[:] = accuracy
+    assert not p.is_valid()
+    out = sample_packet(seq=3)
+    assert reason_of(encode(p)) == reason
+    with pytest.raises(PacketError):
+        decode(encode(p), out)
+    assert_same(out, sample_packet(seq=3))

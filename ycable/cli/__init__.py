@@ -10,6 +10,7 @@ import argparse
 from collections.abc import Sequence
 
 from ycable.cli.common import EXIT_INTERRUPTED, EXIT_RUNTIME_ERROR, EXIT_USAGE, Register, UsageError, eprint
+from ycable.cli.mocap import register_mocap_relay
 from ycable.cli.processes import register_flightstack, register_offboard, register_plant
 from ycable.cli.runs import register_plot, register_sitl
 from ycable.cli.sim import register_sim
@@ -25,6 +26,7 @@ SUBCOMMANDS: list[Register] = [
     register_flightstack,
     register_offboard,
     register_inspect,
+    register_mocap_relay,
 ]
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from ground.config_file import ConfigError
 from ground.offboard_config import load_offboard
 from ground.runconfig import PORTS_HELP, RunConfigs, load_run_configs, parse_ports
+from ground.sim_estimate_config import load_sim_estimate
 from ground.sitl_config import SitlConfig
 from sim_plant.arducopter_vehicle import GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST
 from sim_plant.server import LockstepError, PlantServer
@@ -88,9 +89,10 @@ def _run_vehicle_mode(args: argparse.Namespace, cfg: RunConfigs, sitl: SitlConfi
             o = load_offboard((args.config_dir / "offboard.toml") if args.config_dir else None)
             guid = GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST if o.ardupilot_thrust_meaning == "thrust" else 0
             ardupilot = ArduPilotParams(guid, o.climb_rate_up_m_s, o.climb_rate_down_m_s)
+        estimate = load_sim_estimate((args.config_dir / "sim_estimate.toml") if args.config_dir else None)
         server = VehicleModeServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, speed=args.speed,
                                    com_of_loss_t_s=args.com_of_loss_t, max_duration_s=args.duration,
-                                   ardupilot=ardupilot)  # fmt: skip
+                                   ardupilot=ardupilot, estimate=estimate)  # fmt: skip
     except (ConfigError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -4,7 +4,8 @@
 another vehicle or component on the same link), keeps what its HEARTBEATs and COMMAND_ACKs say
 (armed, mode, a DO_SET_MODE that was accepted but not yet reflected), reads back the autopilot's
 safety parameters (:mod:`flightstack.autopilot_checks`), feeds position, attitude and
-odometry samples to the :class:`~flightstack.telemetry_monitor.TelemetryMonitor`, asks for the
+odometry samples to the :class:`~flightstack.telemetry_monitor.TelemetryMonitor` (and the EKF origin
+and accuracy messages to its :class:`~flightstack.frame.FormationFrame`), asks for the
 telemetry rates it needs (and asks again when a stream falls below them), and sends our HEARTBEAT,
 the attitude setpoints and the commands. Everything in and out is recorded in a .tlog. A broken
 datagram or a message it cannot handle is counted and logged; it never takes the loop down.
@@ -25,7 +26,7 @@ from pymavlink.dialects.v20 import common as M
 
 from flightstack.attitude_setpoint import AttitudeSetpoint
 from flightstack.autopilot_checks import PARAMS
-from flightstack.offboard_supervisor import CMD_ARM, CMD_HOLD, CMD_OFFBOARD
+from flightstack.offboard_supervisor import CMD_ARM, CMD_HOLD, CMD_OFFBOARD, CMD_TAKEOFF
 from flightstack.telemetry_monitor import TelemetryMonitor
 from ground.offboard_config import OffboardConfig
 from mavlink_bridge import autopilot as ap
@@ -36,6 +37,8 @@ MAX_RX_PER_TICK = 200
 INTERVAL_RECHECK_S = 5.0  # a stream below its rate is re-requested at most this often
 COMPANION_HEARTBEAT_PERIOD_S = 1.0
 PARAM_RETRY_S = 1.0  # a safety parameter not answered is asked for again this often
+ORIGIN_RECHECK_S = 5.0  # [frame] source = "gps": GPS_GLOBAL_ORIGIN is asked for again this often once known
+FRAME_MESSAGES = ("GPS_GLOBAL_ORIGIN", "ESTIMATOR_STATUS", "GPS_RAW_INT")
 GCS_SYSID = 255  # until the autopilot is found: then we share its system id, as a companion computer does
 LINK_COUNTS = ("commands", "acks_accepted", "acks_refused", "rx_messages", "rx_bad", "heartbeats",
                "interval_requests")  # fmt: skip
@@ -81,7 +84,12 @@ class AutopilotLink:
         self._params_asked_s = -math.inf
         self._params_since_s: float | None = None  # when the autopilot was found: the read timeout runs from here
         self.home_ned_m: tuple[float, float, float] | None = None  # HOME_POSITION in the autopilot's local frame
+        self.home_alt_amsl_m = math.nan  # HOME_POSITION's altitude (PX4's take-off altitude is AMSL)
+        self.takeoff_height_m = 0.0  # CMD_TAKEOFF climbs this high above home (set by the controller)
+        self.takeoff_accepted = False  # MAV_CMD_NAV_TAKEOFF was ACKed ACCEPTED
         self._home_asked_s = -math.inf
+        self._origin_asked_s = -math.inf
+        self._origin_seen_s = -math.inf
         self._other_systems: set[int] = set()
         self._last_mode_cmd = ""
         self._interval_checked_s = -math.inf
@@ -154,6 +162,11 @@ class AutopilotLink:
                 if self.home_ned_m is None:
                     log.info("vehicle %d: home at %.2f, %.2f, %.2f m (local NED)", self.vehicle_id, *home)
                 self.home_ned_m = home
+                self.home_alt_amsl_m = float(m.altitude) * 1e-3
+                if self.tel.frame is not None:
+                    self.tel.frame.on_home(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3, home)
+        elif kind in FRAME_MESSAGES:
+            self._on_frame_message(kind, m, now_s)
         elif kind == "PARAM_VALUE":
             name = str(m.param_id).split("\x00", 1)[0]
             if name in self._param_names:
@@ -163,6 +176,22 @@ class AutopilotLink:
             text = str(m.text).rstrip("\x00")
             log.info("vehicle %d autopilot: %s", self.vehicle_id, text)
             self.on_statustext(int(m.severity), text)
+
+    def _on_frame_message(self, kind: str, m: Any, now_s: float) -> None:
+        """GPS_GLOBAL_ORIGIN, ESTIMATOR_STATUS, GPS_RAW_INT: the EKF origin and the accuracy (flightstack.frame)."""
+        frame = self.tel.frame
+        if frame is None:
+            return
+        if kind == "GPS_GLOBAL_ORIGIN":
+            if self._origin_seen_s == -math.inf:
+                log.info("vehicle %d: EKF origin %.7f, %.7f, %.3f m (GPS_GLOBAL_ORIGIN)", self.vehicle_id,
+                         m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)  # fmt: skip
+            self._origin_seen_s = now_s
+            frame.on_ekf_origin(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
+        elif kind == "ESTIMATOR_STATUS":
+            frame.on_estimator_status(now_s, float(m.pos_horiz_accuracy), float(m.pos_vert_accuracy), int(m.flags))
+        else:  # GPS_RAW_INT: h_acc, v_acc in mm (0: unknown)
+            frame.on_gps_raw(now_s, int(m.fix_type), float(m.h_acc) * 1e-3, float(m.v_acc) * 1e-3)
 
     def _on_heartbeat(self, m: Any, src: tuple[int, int], now_s: float) -> None:
         if m.autopilot == M.MAV_AUTOPILOT_INVALID or m.type in (M.MAV_TYPE_GCS, M.MAV_TYPE_ONBOARD_CONTROLLER):
@@ -203,6 +232,8 @@ class AutopilotLink:
         if m.command == M.MAV_CMD_DO_SET_MODE and ok and self._last_mode_cmd == CMD_OFFBOARD:
             self.mode_ack_offboard = True
             self.mode_ack_until_s = now_s + self.ocfg.mode_retry_s
+        if m.command == M.MAV_CMD_NAV_TAKEOFF and ok:
+            self.takeoff_accepted = True
         if m.command == M.MAV_CMD_DO_GRIPPER:
             self.on_release_ack(ok, int(m.result))
         elif not ok:
@@ -243,6 +274,12 @@ class AutopilotLink:
         assert self.target is not None
         if cmd == CMD_ARM:
             msg = ap.command_long(*self.target, M.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
+        elif cmd == CMD_TAKEOFF:
+            if not math.isfinite(self.home_alt_amsl_m):
+                log.warning("vehicle %d: no HOME_POSITION yet: take-off not sent", self.vehicle_id)
+                return
+            params = self.dialect.takeoff_params(self.home_alt_amsl_m, self.takeoff_height_m)
+            msg = ap.command_long(*self.target, M.MAV_CMD_NAV_TAKEOFF, params)
         else:
             params = self.dialect.offboard_params() if cmd == CMD_OFFBOARD else self.dialect.hold_params()
             msg = ap.command_long(*self.target, M.MAV_CMD_DO_SET_MODE, params)
@@ -286,6 +323,18 @@ class AutopilotLink:
         msg_id = float(M.MAVLINK_MSG_ID_HOME_POSITION)
         self.send(ap.command_long(*self.target, M.MAV_CMD_REQUEST_MESSAGE, (msg_id,)))
 
+    def request_frame(self, now_s: float) -> None:
+        """[frame] source = "gps": ask for GPS_GLOBAL_ORIGIN (MAV_CMD_REQUEST_MESSAGE) every ``PARAM_RETRY_S``
+        until it has come, then every ``ORIGIN_RECHECK_S`` (an origin that moves is an estimator reset)."""
+        if self.target is None or self.tel.frame is None or self.ocfg.frame.source != "gps":
+            return
+        period = PARAM_RETRY_S if self._origin_seen_s == -math.inf else ORIGIN_RECHECK_S
+        if now_s - self._origin_asked_s < period:
+            return
+        self._origin_asked_s = now_s
+        msg_id = float(M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+        self.send(ap.command_long(*self.target, M.MAV_CMD_REQUEST_MESSAGE, (msg_id,)))
+
     def missing_params(self) -> list[str]:
         return [n for n in self._param_names if n not in self.params]
 
@@ -295,6 +344,11 @@ class AutopilotLink:
             msg_id = getattr(M, f"MAVLINK_MSG_ID_{name}")
             self.send(ap.command_long(*self.target, M.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz)))
             self.counts["interval_requests"] += 1
+        if self.ocfg.frame.source == "gps":  # the accuracy the frame gate rests on (flightstack.frame)
+            interval_us = 1e6 / self.ocfg.frame.accuracy_stream_hz
+            for msg_id in (M.MAVLINK_MSG_ID_ESTIMATOR_STATUS, M.MAVLINK_MSG_ID_GPS_RAW_INT):
+                self.send(ap.command_long(*self.target, M.MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), interval_us)))
+                self.counts["interval_requests"] += 1
 
     def check_rates(self, now_s: float) -> None:
         """A stream below its rate is asked for again (an autopilot may have reset its streams)."""

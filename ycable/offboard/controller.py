@@ -31,6 +31,8 @@ from flightstack.attitude_setpoint import (
     attitude_setpoint,
 )  # fmt: skip
 from flightstack.autopilot_checks import check
+from flightstack.autopilot_response import AutopilotResponse
+from flightstack.frame import FormationFrame, formation_size_range, gate_length_m
 from flightstack.mission_clock import MissionClock
 from flightstack.offboard_supervisor import Inputs, OffboardSupervisor, Phase
 from flightstack.telemetry_monitor import TelemetryMonitor
@@ -38,6 +40,7 @@ from flightstack.trajectory import Trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from ground.config import XI_CHANNELS
 from ground.offboard_config import OffboardConfig
+from ground.peer_packet import PeerPacket
 from ground.runconfig import RunConfigs
 from mavlink_bridge import autopilot as ap
 from ycable.offboard.autopilot_link import AutopilotLink
@@ -64,6 +67,7 @@ class VehicleOptions:
     gcs_url: str | None = None  # udpout:host:port of a ground station for this controller's own link
     exit_at_end: bool = False  # vehicle 1: hand back and stop when the mission's duration has elapsed
     target_system: int | None = None  # the autopilot's system id (default: sitl.toml [mavlink] system_ids)
+    takeoff: bool = False  # take off with the autopilot's own take-off (PX4) before engaging
 
 
 class VehicleController:
@@ -72,14 +76,23 @@ class VehicleController:
     def __init__(self, opts: VehicleOptions, cfgs: RunConfigs, ocfg: OffboardConfig, out_dir: Path) -> None:
         if opts.autopilot not in ap.AUTOPILOT_IDS:
             raise ValueError(f"--autopilot must be one of {', '.join(ap.AUTOPILOT_IDS)}, got {opts.autopilot!r}")
+        if opts.takeoff and opts.autopilot != "px4":
+            raise ValueError(
+                "--takeoff is PX4's AUTO.TAKEOFF; ArduPilot takes off in GUIDED with a position "
+                "estimate: take off from the ground station, then start without --takeoff"
+            )
         self.opts = opts
         self.vehicle_id = vid = opts.instance + 1
         self.dialect = ap.Dialect(opts.autopilot, ocfg.ardupilot_hold_mode)
         self.vehicle = cfgs.vehicle
+        # the offboard path's x, y, z gains (offboard_gains.toml: derived on the autopilot's attitude loop);
         # the position loop runs once per setpoint: its discretisations use that rate
-        gains = ocfg.position_gains(cfgs.gains)
+        designed = cfgs.offboard_gains.apply(cfgs.gains)
+        gains = ocfg.position_gains(designed)
+        log.info("vehicle %d: position gains of the offboard path from %s (epsilon %g)", vid,
+                 cfgs.offboard_gains.source, gains.epsilon)  # fmt: skip
         for name in XI_CHANNELS:
-            if gains.channels[name] != cfgs.gains.channels[name]:
+            if gains.channels[name] != designed.channels[name]:
                 log.warning("vehicle %d: UDE %s: T raised to %.0f ms (%g ticks of %g Hz)", vid, name,
                             1e3 * gains.ude_time_constant(name), ocfg.ude_min_ticks, ocfg.setpoint_hz)  # fmt: skip
         reference = Trajectory(cfgs.scenario.reference)
@@ -93,6 +106,8 @@ class VehicleController:
         o = ocfg
         self.tel = TelemetryMonitor(dict(o.stream_rates_hz), o.stale_timeout_s, o.rate_window_s,
                                     o.min_rate_fraction, o.max_position_jump_m, o.max_bad_samples)  # fmt: skip
+        self.frame = self._make_frame(vid, ocfg, reference, cfgs)
+        self.tel.frame = self.frame  # the one place positions are mapped into the formation frame: tel.fill
         self.sup = OffboardSupervisor(ocfg.pre_offboard_stream_s, ocfg.mode_retry_s, ocfg.mode_attempts)
         self.recorder = Recorder(out_dir, vid)
         self.sp = AttitudeSetpoint()  # filled in place by attitude_setpoint() each tick, shown to the GCS
@@ -102,6 +117,10 @@ class VehicleController:
         try:  # from here on a failure must close the Zenoh session, or its threads keep the process alive
             self.peer = LatestPeer(self.zenoh, ocfg.peer_timeout_s)
             self.fs = FlightStack(vid, cfgs.vehicle, gains, self.peer, self.mission)
+            if cfgs.offboard_gains.lag_aware:  # the UDE compares with what the autopilot delivers
+                model = cfgs.offboard_gains.models[opts.autopilot]
+                self.fs.use_autopilot_response(AutopilotResponse(model, 1.0 / ocfg.setpoint_hz))
+                log.info("vehicle %d: lag-aware UDE on the %s model (%s)", vid, opts.autopilot, model.source)
             if meaning == THRUST_CLIMB_RATE:
                 self.fs.close_by_autopilot(XI_CHANNELS.index("z"))  # the autopilot flies the climb rate
             sysid = opts.target_system or cfgs.sitl.system_ids[opts.instance]
@@ -122,6 +141,8 @@ class VehicleController:
         self.meas = Measurements()
         self.have_meas = False
         self.inp = Inputs()
+        self._peer_pkt: PeerPacket | None = None  # this tick's fresh peer packet (the frame gate reads it)
+        self._frame_decision = ""  # the frame gate's last decision, logged when it changes
         self.counts = dict.fromkeys(
             ("setpoints", "fallback_setpoints", "tilt_limited", "thrust_limited", "refused_setpoints"), 0
         )
@@ -153,9 +174,15 @@ class VehicleController:
         inp = self._inputs(now_s, ok, problem, peer_age_scale)
         inp.autopilot_problem = self._autopilot_problem(now_s)
         inp.height_problem = self._height_problem(now_s) if ok else ""
+        inp.takeoff_requested = self.opts.takeoff
+        inp.takeoff_accepted = self.link.takeoff_accepted
+        inp.takeoff_problem = self._takeoff_problem() if self.opts.takeoff else ""
+        inp.frame_problem, inp.frame_fault = self._frame_check(now_s, ok)
         act = self.sup.step(inp)
         for level, text in act.messages:
             self._event(level, text)
+        if act.engaged_now:
+            self._engaged_on_frame()
         if self.have_meas:
             self._position_loop(now_s, act.engaged_now, act.status)
         if act.stream:
@@ -177,6 +204,7 @@ class VehicleController:
         inp.now_s = now_s
         inp.telemetry_ok, inp.telemetry_problem = ok, problem
         inp.peer_fresh = pkt is not None and age <= s.ocfg.peer_timeout_s
+        self._peer_pkt = pkt if inp.peer_fresh else None
         inp.peer_status = pkt.status if pkt is not None else 0
         inp.gcs_lost = self.gcs is not None and self.gcs.lost(now_s)
         inp.velocity_problem = self._velocity_problem() if ok else ""
@@ -224,6 +252,61 @@ class VehicleController:
             return f"lower than {floor_m:g} m above home (the engage height): take off first"
         return ""
 
+    # --- the frame (flightstack.frame: one frame for both vehicles, and its gate) ------------------------
+    def _make_frame(self, vid: int, ocfg: OffboardConfig, reference: Trajectory, cfgs: RunConfigs) -> FormationFrame:
+        """The frame gate's length from the scenario's L_d range and the upper cables (docs/offboard.md)."""
+        ld_min, ld_max = formation_size_range(reference, cfgs.scenario.duration_s)
+        gate_m = gate_length_m(ld_min, ld_max, cfgs.vehicle.upper_cable_m)
+        f = ocfg.frame
+        frame = FormationFrame(f, vid, gate_m)
+        log.info("vehicle %d: frame %s, gate %s: relative position error bound <= %.3f m (%g x min(L_d %.3f m, "
+                 "2 l_q - L_d max %.3f m))", vid, f.source, f.gate, frame.threshold_m, f.max_relative_error_fraction,
+                 ld_min, 2 * cfgs.vehicle.upper_cable_m - ld_max)  # fmt: skip
+        if f.gate == "warn":
+            log.error("vehicle %d: FRAME GATE OFF ([frame] gate = \"warn\" in %s): the formation may engage on "
+                      "a frame too poor for it; research runs only", vid, ocfg.source or "offboard.toml")  # fmt: skip
+        return frame
+
+    def _frame_check(self, now_s: float, ok: bool) -> tuple[str, str]:
+        """(frame_problem, frame_fault) for the supervisor; the decision is logged when it changes."""
+        for level, text in self.frame.events:
+            self._event(level, f"frame: {text}")
+        self.frame.events.clear()
+        self.link.request_frame(now_s)
+        if not ok:
+            return "no position", ""
+        problem, fault = self.frame.verdict(now_s, self.meas.pos_ned_m, self._peer_pkt)
+        decision = str(self.frame.last.get("decision", ""))
+        if decision == "overridden" and self._frame_decision != "overridden":
+            self._event("error", f'frame gate overridden ([frame] gate = "warn"): {self.frame.last["problem"]}')
+        elif decision == "pass" and self._frame_decision != "pass":
+            n = self.frame.last
+            self._event("info", f"frame gate passed: relative error bound {n['relative_error_m']:.4f} m <= "
+                                f"{n['threshold_m']:.4f} m")  # fmt: skip
+        self._frame_decision = decision
+        return problem, fault
+
+    def _engaged_on_frame(self) -> None:
+        """The frame the vehicle engaged on is fixed from here on (a change trips); its numbers go in the stats."""
+        self.frame.lock()
+        n = self.frame.last
+        if n.get("relative_error_m") is not None:
+            log.info("vehicle %d: engaged on the %s frame, relative error bound %.4f m (limit %.4f m), distance to "
+                     "the peer %.3f m", self.vehicle_id, n["source"], n["relative_error_m"], n["threshold_m"],
+                     n["distance_m"])  # fmt: skip
+
+    def _takeoff_problem(self) -> str:
+        """Not yet steady at the take-off height above home ("" once there); the height rides on the link."""
+        link, o = self.link, self.settings.ocfg
+        link.takeoff_height_m = o.takeoff_height_m
+        if link.home_ned_m is None or not self.have_meas:
+            return "no HOME_POSITION or position yet"
+        height_m = link.home_ned_m[2] - float(self.meas.pos_ned_m[2])
+        climb_m_s = -float(self.meas.vel_ned_m_s[2])
+        if height_m < o.takeoff_height_m - o.takeoff_tolerance_m or abs(climb_m_s) > o.takeoff_settled_m_s:
+            return f"climbing to {o.takeoff_height_m:g} m above home"  # one text: the log says it once
+        return ""
+
     def _position_loop(self, now_s: float, engaged_now: bool, status: int) -> None:
         if engaged_now or not self._fs_started:
             # engaging: the UDE starts from what the autopilot's own loop has flown (vehicle 1's
@@ -241,6 +324,7 @@ class VehicleController:
             self._event("info", f"scenario release_s reached at mission time {t_release:.3f} s")
             self._release_payload()
         self.fs.packet.status = status
+        self.frame.fill_packet(self.fs.packet, now_s)
         self.fs.position_step(self.meas)  # also publishes this tick's packet to the peer
 
     def _send_setpoint(self, neutral: bool) -> None:
@@ -323,6 +407,7 @@ class VehicleController:
             "acks": link.acks,
             "autopilot_params": link.params,
             "autopilot_refused": self._autopilot_verdict,
+            "frame": self.frame.stats(),
             "max_tick_late_wall_s": self.max_tick_late_wall_s,
             "max_tick_late_at_s": self.max_tick_late_at_s,
             **self.counts,

@@ -61,6 +61,12 @@ def build_parser(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "without it, arming comes from the pilot or a ground station's ARM to this controller",
     )
     ap.add_argument(
+        "--takeoff",
+        action="store_true",
+        help="PX4: arm (implies --arm) and take off with the autopilot's own take-off to "
+        "offboard.toml [mode] takeoff_height_m, then engage; without it the vehicle must be airborne",
+    )
+    ap.add_argument(
         "--gcs",
         action="append",
         default=None,
@@ -117,9 +123,9 @@ def run(args: argparse.Namespace) -> int:
     controllers: list[VehicleController] = []
     try:
         for k, inst in enumerate(args.instance):
-            opts = VehicleOptions(inst, args.vehicle[k], args.autopilot, args.arm,
+            opts = VehicleOptions(inst, args.vehicle[k], args.autopilot, args.arm or args.takeoff,
                                   args.gcs[k] if args.gcs else None, args.exit_at_end and inst == 0,
-                                  args.sysid[k] if args.sysid else None)  # fmt: skip
+                                  args.sysid[k] if args.sysid else None, takeoff=args.takeoff)  # fmt: skip
             controllers.append(VehicleController(opts, cfgs, ocfg, out))
             log.info("vehicle %d: %s on %s, records in %s", inst + 1, args.autopilot, args.vehicle[k], out)
         return run_controllers(controllers, ocfg, args.speed)

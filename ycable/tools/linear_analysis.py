@@ -4,16 +4,22 @@ Remark 3 offers two ways to get the attitude reference derivatives eta_d', eta_d
 and (45): set them to zero, or differentiate eta_d numerically. Around hover (psi = 0, F = m g) the
 x channel of both vehicles with (42), (44), (46), (47), the UDEs (54) in x and theta, the command
 conversion theta_d = -u_x / g of (58) and the attitude loop (43)/(45) is linear; its eigenvalues
-decide which option the loop needs. ``python -m ycable.tools.linear_analysis`` prints them.
+decide which option the loop needs. ``python -m ycable.tools.linear_analysis`` prints them;
+``--offboard`` prints the offboard path's margins on the autopilots' attitude loops instead
+(:mod:`ycable.tools.offboard_analysis`).
 """
 
 from __future__ import annotations
 
+import argparse
 from typing import Literal
 
 import numpy as np
 
 from ground.config import Gains, load_gains
+from ground.offboard_config import load_offboard
+from ground.offboard_gains import MODEL_NAMES, load_offboard_gains
+from ycable.tools.offboard_analysis import loops, margins, table
 
 Option = Literal["zero", "first", "full"]
 OPTIONS: tuple[Option, ...] = ("zero", "first", "full")
@@ -79,7 +85,33 @@ def spectral_abscissa(A: np.ndarray) -> float:
     return float(np.max(np.linalg.eigvals(A).real))
 
 
-def main() -> None:
+def offboard_report() -> None:
+    """The offboard path: Table 3 and the offboard gains on each autopilot model; stability over the epsilons."""
+    gains, og, ocfg = load_gains(), load_offboard_gains(), load_offboard()
+    hz, ticks = ocfg.setpoint_hz, ocfg.ude_min_ticks
+    for name in MODEL_NAMES:
+        print(f"{name}: {og.models[name].source}")
+        print(f"  Table 3 gains (gains.toml), the paper's UDE, epsilon {gains.epsilon:g}, {hz:g} Hz setpoints:")
+        print("\n".join(table(gains, og, name, hz, ticks, lag_aware=False)))
+        kind = "lag-aware" if og.lag_aware else "the paper's"
+        print(f"  offboard gains ({og.source}), {kind} UDE, epsilon {gains.epsilon:g}:")
+        print("\n".join(table(og.apply(gains), og, name, hz, ticks, og.lag_aware)))
+        worst = {
+            eps: max(margins(lp).spectral_abscissa for lp in
+                     loops(og.apply(gains.with_epsilon(eps)), og.models[name], hz, og.requirements.peer_delay_s, ticks,
+                           og.lag_aware))
+            for eps in og.requirements.epsilons
+        }  # fmt: skip
+        print("  offboard gains, slowest closed-loop pole over epsilon: "
+              + ", ".join(f"{eps:g}: {a:+.2f} 1/s" for eps, a in worst.items()))  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--offboard", action="store_true", help="the offboard path on the autopilots' attitude loops")
+    if parser.parse_args(argv).offboard:
+        offboard_report()
+        return
     gains = load_gains()
     print(f"x-channel cascade, Table 3 gains, command filter {gains.att_ref_freq_rad_s:g} rad/s")
     for eps in (0.5, 1.0, 2.0, 5.0):
