@@ -19,6 +19,10 @@ class SimEstimateConfig:
     plant_origin: tuple[float, float, float] = (47.397742, 8.545594, 489.4)  # lat deg, lon deg, alt m
     mocap_noise_m: float = 0.0
     mocap_accuracy_m: float = 0.003
+    mocap_estimator_sigma_h_m: float = 0.0  # the EKF's own error on motion capture (a correlated process)
+    mocap_estimator_sigma_v_m: float = 0.0
+    mocap_estimator_corr_s: float = 0.45
+    mocap_estimator_step_s: float = 0.01
     gps_sigma_h_m: float = 0.35
     gps_sigma_v_m: float = 0.6
     gps_tau_s: float = 100.0
@@ -50,6 +54,10 @@ def load_sim_estimate(path: str | Path | None = None) -> SimEstimateConfig:
         plant_origin=(lat, lon, alt),
         mocap_noise_m=mocap.number("noise_m", ge=0, le=1),
         mocap_accuracy_m=mocap.number("accuracy_m", gt=0, le=10),
+        mocap_estimator_sigma_h_m=mocap.number("estimator_sigma_h_m", ge=0, le=1),
+        mocap_estimator_sigma_v_m=mocap.number("estimator_sigma_v_m", ge=0, le=1),
+        mocap_estimator_corr_s=mocap.number("estimator_corr_s", gt=0, le=100),
+        mocap_estimator_step_s=mocap.number("estimator_step_s", gt=0, le=1),
         gps_sigma_h_m=gps.number("sigma_h_m", ge=0, le=100),
         gps_sigma_v_m=gps.number("sigma_v_m", ge=0, le=100),
         gps_tau_s=gps.number("tau_s", gt=0),

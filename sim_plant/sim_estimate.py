@@ -5,7 +5,10 @@ source. :class:`EstimateModel` gives a simulated vehicle the same (``ycable offb
 the frames, :mod:`flightstack.frame`):
 
 * ``source = "mocap"``: motion capture fed to the EKF; the local frame is the plant's (shared by both
-  vehicles), white noise of ``mocap.noise_m`` per axis; ESTIMATOR_STATUS reports ``mocap.accuracy_m``.
+  vehicles), white noise of ``mocap.noise_m`` per axis, plus the EKF's own wandering error (a critically
+  damped second-order process per axis, 1 sigma ``estimator_sigma_h_m`` / ``_v_m``, autocorrelation
+  1/e after ``estimator_corr_s``; its rate is the velocity's error), seeded like the GPS bias;
+  ESTIMATOR_STATUS reports ``mocap.accuracy_m``.
   No GPS: no GPS_GLOBAL_ORIGIN or GPS_RAW_INT (REQUEST_MESSAGE of them is DENIED, as on PX4 without GPS).
 * ``source = "gps"``: the EKF origin is where the vehicle started (on the ground below its start point),
   as PX4 sets it at its first GPS fix. The GPS error is a bias b(t) per axis, a first-order Gauss-Markov
@@ -47,13 +50,27 @@ class EstimateModel:
         self.origin_bias_ned_m = self.bias_ned_m.copy() if self.gps else np.zeros(3)
         n, e, d = (self.origin_plant_ned_m + self.origin_bias_ned_m).tolist()
         self.origin_geodetic = geodetic_from_ned(n, e, d, *cfg.plant_origin)  # lat deg, lon deg, alt m
+        # mocap: the EKF's own error (position, rate), x'' = -2 w x' - w^2 x + q n; autocorrelation
+        # (1 + w t) e^(-w t) is 1/e at w t = 2.146; stationary var(x) = q^2 / (4 w^3), var(x') = w^2 var(x)
+        self.ekf_sigma = np.array([cfg.mocap_estimator_sigma_h_m] * 2 + [cfg.mocap_estimator_sigma_v_m])
+        if self.gps:
+            self.ekf_sigma[:] = 0.0
+        self._ekf_w = 2.146 / cfg.mocap_estimator_corr_s
+        self.ekf_err_ned_m = self.ekf_sigma * self._rng.standard_normal(3)
+        self.ekf_rate_ned_m_s = self._ekf_w * self.ekf_sigma * self._rng.standard_normal(3)
+        self._ekf_t_s = 0.0
+        self._vel = np.zeros(3)
         self.h_acc_m = math.sqrt(2.0) * cfg.gps_sigma_h_m if self.gps else cfg.mocap_accuracy_m
         self.v_acc_m = cfg.gps_sigma_v_m if self.gps else cfg.mocap_accuracy_m
         self._local = np.zeros(3)
 
     def advance_to(self, t_s: float) -> None:
-        """Advance the bias to simulated time ``t_s`` in whole ``step_s`` steps (time only moves forward)."""
-        if not self.gps or not math.isfinite(t_s):
+        """Advance the bias (gps) or the EKF's error (mocap) to simulated time ``t_s`` in whole steps (time
+        only moves forward)."""
+        if not math.isfinite(t_s):
+            return
+        if not self.gps:
+            self._advance_ekf_error(t_s)
             return
         step = self.cfg.gps_step_s
         a = math.exp(-step / self.cfg.gps_tau_s)
@@ -62,6 +79,23 @@ class EstimateModel:
             self.bias_ned_m[:] = a * self.bias_ned_m + w * self._rng.standard_normal(3)
             self._t_s += step
 
+    def _advance_ekf_error(self, t_s: float) -> None:
+        if not self.ekf_sigma.any():
+            return
+        step, w = self.cfg.mocap_estimator_step_s, self._ekf_w
+        q = self.ekf_sigma * math.sqrt(4.0 * w**3)
+        x, v = self.ekf_err_ned_m, self.ekf_rate_ned_m_s
+        while self._ekf_t_s + step <= t_s + 1e-9:  # semi-implicit Euler (stable for w * step << 1)
+            v += step * (-2.0 * w * v - w * w * x) + q * math.sqrt(step) * self._rng.standard_normal(3)
+            x += step * v
+            self._ekf_t_s += step
+
+    def local_vel_ned_m_s(self, plant_vel_ned_m_s: np.ndarray) -> np.ndarray:
+        """The EKF's velocity of a plant velocity (the rate of its position error added; a reused buffer)."""
+        self._vel[:] = plant_vel_ned_m_s
+        self._vel += self.ekf_rate_ned_m_s
+        return self._vel
+
     def local_ned_m(self, plant_ned_m: np.ndarray) -> np.ndarray:
         """The EKF's local position of a plant-frame position (a reused buffer)."""
         loc = self._local
@@ -69,8 +103,10 @@ class EstimateModel:
         loc -= self.origin_plant_ned_m
         if self.gps:
             loc += self.bias_ned_m - self.origin_bias_ned_m
-        elif self.cfg.mocap_noise_m > 0:
-            loc += self.cfg.mocap_noise_m * self._rng.standard_normal(3)
+        else:
+            loc += self.ekf_err_ned_m
+            if self.cfg.mocap_noise_m > 0:
+                loc += self.cfg.mocap_noise_m * self._rng.standard_normal(3)
         return loc
 
     def home_local_ned_m(self, home_plant_ned_m: np.ndarray) -> np.ndarray:

@@ -40,12 +40,18 @@ class VehicleProcess:
 
 
 @contextmanager
-def vehicle_mode_plant(tmp_path: Path, com_of_loss_t_s: float, duration_s: float = 120.0) -> Iterator[VehicleProcess]:
-    """``ycable plant scenario1 --vehicle-mode`` on free ports, stopped whatever happens."""
+def vehicle_mode_plant(
+    tmp_path: Path, com_of_loss_t_s: float, duration_s: float = 120.0, exact_estimate: bool = True
+) -> Iterator[VehicleProcess]:
+    """``ycable plant scenario1 --vehicle-mode`` on free ports, stopped whatever happens.
+
+    ``exact_estimate`` (the default here): the vehicles report their true state, so a test can compare
+    the telemetry it reads with known positions; without it they carry sim_estimate.toml's EKF error."""
     ports = free_ports(N_PORTS)
     out, stderr_path = tmp_path / "run", tmp_path / "plant.stderr.log"
     argv = [sys.executable, "-m", "ycable", "plant", "scenario1", "--out", str(out), "--vehicle-mode", "--duration",
-            str(duration_s), "--com-of-loss-t", str(com_of_loss_t_s), "--ports", ",".join(map(str, ports))]  # fmt: skip
+            str(duration_s), "--com-of-loss-t", str(com_of_loss_t_s), "--ports", ",".join(map(str, ports)),
+            *(["--exact-estimate"] if exact_estimate else [])]  # fmt: skip
     with stderr_path.open("wb") as err:
         proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
     try:

@@ -10,8 +10,11 @@ time, and at 2x the 0.3 s stale-telemetry timeout was 150 ms of wall time, which
 from __future__ import annotations
 
 import json
+import re
+import shutil
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -47,25 +50,40 @@ def series(run_dir: Path) -> dict[str, np.ndarray]:
     return {name: data[name] for name in data.dtype.names}
 
 
-def test_scenario1_flies_end_to_end_within_the_formation_error(run_dir: Path) -> None:
+def test_scenario1_flies_end_to_end_and_agrees_with_real_px4(run_dir: Path) -> None:
+    """The stand-in (PX4's attitude structure, its EKF-on-mocap error, configs/sim_estimate.toml) against
+    real PX4 SIH in the motion-capture setup (tests/data/px4_offboard_reference.toml): the formation-size
+    error after the first 10 s of the mission, mean |.| and rms, each within the issue's factor. The max
+    is printed, not asserted: it is one extreme of one flight (real PX4's two flights: 13.6 and 18.0 cm),
+    and the stand-in's has come out 9-12 cm, a factor 1.1-2 below (its estimate error is Gaussian; real
+    EKF2 adds rarer, larger excursions)."""
     s = summary(run_dir)
     ts = series(run_dir)
     t, err = ts["t_s"], ts["L_m"] - ts["L_d_m"]
     why = f"handed back: {s['handed_back_because']}, loops late (wall s): {s['max_loop_late_wall_s']}"
     assert t[-1] > 79.0, why  # the whole 80 s mission, in mission time
-    settled = np.abs(err[t >= SETTLE_S]).max()
-    final_mm = float(s["formation_size_error_final_m"]) * 1e3
-    print(f"offboard scenario 1: formation error max {s['formation_size_error_max_m']:.4f} m, "
-          f"after {SETTLE_S:g} s {settled * 1e3:.2f} mm, final {final_mm:.3f} mm")  # fmt: skip
-    assert settled < 0.005  # the formation shrinks 1 -> 0.5 m and climbs 3 m: within 5 mm throughout
-    assert abs(float(s["formation_size_error_final_m"])) < 0.002
+    e = err[t >= SETTLE_S]
+    flown = {"max": float(np.abs(e).max()), "mean_abs": float(np.abs(e).mean()), "rms": float(np.sqrt(np.mean(e**2)))}
+    ref = tomllib.loads((REPO / "tests" / "data" / "px4_offboard_reference.toml").read_text())
+    k = ref["agreement_factor"]
+    both = {n: (round(100 * v, 2), round(100 * ref[f"formation_error_{n}_m"], 2)) for n, v in flown.items()}
+    print("offboard scenario 1 after 10 s, stand-in vs real PX4 [cm]:", both)
+    for name in ("mean_abs", "rms"):
+        value, real = flown[name], ref[f"formation_error_{name}_m"]
+        assert real / k <= value <= real * k, f"{name}: stand-in {value:.4f} m, real PX4 {real:.4f} m"
     # the start: the autopilot's own hold let the cable pull the vehicles together before OFFBOARD
-    assert float(s["formation_size_error_max_m"]) < 0.1
-    assert float(s["q1_position_error_final_m"]) < 0.01 and float(s["q2_position_error_final_m"]) < 0.01
+    assert float(s["formation_size_error_max_m"]) < 0.2
     assert s["all_finite"] and s["plant_fault"] is None and s["slack_events"] == 0
     assert s["fallback_setpoints"] == [0, 0]
     # the L_d the controllers flew is the scenario's: 1 m, then 0.5 m after the shrink
     assert abs(ts["L_d_m"][0] - 1.0) < 1e-9 and abs(ts["L_d_m"][-1] - 0.5) < 1e-9
+
+
+def test_setpoints_within_the_limits_as_on_real_px4(run_dir: Path) -> None:
+    """Real PX4 in the same setup: no setpoint on the tilt or thrust limits; the stand-in under 5 % each."""
+    for v in (1, 2):
+        st = json.loads((run_dir / f"offboard{v}_stats.json").read_text())
+        assert st["tilt_limited"] < 0.05 * st["setpoints"] and st["thrust_limited"] < 0.05 * st["setpoints"], st
 
 
 def test_both_vehicles_end_in_the_autopilots_hold(run_dir: Path) -> None:
@@ -113,10 +131,18 @@ AP_DURATION_S = 25.0  # the hover, the climb and the start of the cruise
 
 @pytest.fixture(scope="module")
 def ardupilot_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("offboard_ap") / "run"
+    """ArduCopter-like vehicles on an exact estimate: ArduPilot's EKF error on mocap is not measured (the
+    PX4 one of sim_estimate.toml would be a guess), so this flies the control path alone."""
+    base = tmp_path_factory.mktemp("offboard_ap")
+    out, cfg = base / "run", base / "configs"
+    shutil.copytree(REPO / "configs", cfg)
+    est = (cfg / "sim_estimate.toml").read_text()
+    est, n = re.subn(r"(?m)^(estimator_sigma_[hv]_m) = [0-9.]+", r"\1 = 0.0", est)
+    assert n == 2
+    (cfg / "sim_estimate.toml").write_text(est)
     argv = [sys.executable, "-m", "ycable", "sitl", "scenario1", "--offboard", "--autopilot", "ardupilot",
             "--duration", str(AP_DURATION_S), "--speed", str(SPEED), "--free-ports", "--out", str(out), "--json",
-            "--no-plots"]  # fmt: skip
+            "--no-plots", "--config-dir", str(cfg)]  # fmt: skip
     proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-4000:]
     (out / "cli_stdout.json").write_text(proc.stdout)
@@ -171,7 +197,11 @@ def test_plot_from_the_controllers_ground_station_tlogs(run_dir: Path) -> None:
     L, L_d = r.col("L_m"), r.col("L_d_m")
     ok = np.isfinite(L) & np.isfinite(L_d)
     assert ok.sum() > 500
-    assert abs(L[ok][-1] - 0.5) < 0.01 and abs(L_d[ok][-1] - 0.5) < 1e-6  # the shrunk formation, from telemetry
+    # the shrunk formation, from telemetry: each position carries its EKF's error (sim_estimate.toml, about
+    # 2 cm per axis, 1/e after 0.45 s), so the distance of the two is judged over the last 10 s (~20
+    # independent errors: 3 cm is three standard deviations of their median, plus the control's own error)
+    t = r.col("t_s")[ok]
+    assert abs(np.median(L[ok][t > t[-1] - 10.0]) - 0.5) < 0.03 and abs(L_d[ok][-1] - 0.5) < 1e-6
     out = run_dir.parent / "tlog_figures"
     proc = subprocess.run([sys.executable, "-m", "ycable", "plot", str(run_dir), "--from-tlog", "--out", str(out)],
                           cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip

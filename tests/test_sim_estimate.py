@@ -151,3 +151,32 @@ def test_mocap_vehicles_have_no_gps_origin() -> None:
         assert est.pos_horiz_accuracy == pytest.approx(SimEstimateConfig().mocap_accuracy_m)
     finally:
         rig.close()
+
+
+def test_mocap_estimate_error_wanders_as_configured_and_its_rate_is_the_velocity_error() -> None:
+    """The EKF-on-mocap error: stationary sigma and 1/e correlation time as configured (within sampling
+    error over 600 s), velocity error = the position error's rate, the same for the same seed."""
+    cfg = replace(load_sim_estimate(), mocap_noise_m=0.0)
+    model = EstimateModel(cfg, 0, START)
+    zero = np.zeros(3)
+    pos, vel = [], []
+    for k in range(60_000):  # 600 s at 100 Hz
+        model.advance_to(k * 0.01)
+        pos.append(model.local_ned_m(zero).copy())
+        vel.append(model.local_vel_ned_m_s(zero).copy())
+    p, v = np.array(pos), np.array(vel)
+    expected = [cfg.mocap_estimator_sigma_h_m] * 2 + [cfg.mocap_estimator_sigma_v_m]
+    assert np.allclose(p.std(axis=0), expected, rtol=0.2)
+    x = p[:, 0] - p[:, 0].mean()
+    ac = np.correlate(x[:20_000], x[:20_000], "full")[19_999:]
+    t_corr = np.argmax(ac / ac[0] < math.exp(-1)) * 0.01
+    assert t_corr == pytest.approx(cfg.mocap_estimator_corr_s, rel=0.25)
+    assert np.allclose(np.diff(p, axis=0), 0.01 * v[1:], atol=2e-5)  # p(k+1) - p(k) = dt * v(k+1)
+    again = EstimateModel(cfg, 0, START)
+    again.advance_to(5.0)
+    model2 = EstimateModel(cfg, 0, START)
+    model2.advance_to(5.0)
+    assert np.array_equal(again.local_ned_m(zero), model2.local_ned_m(zero))
+    other = EstimateModel(cfg, 1, START)  # the other vehicle: its own errors
+    other.advance_to(5.0)
+    assert not np.allclose(other.local_ned_m(zero), again.local_ned_m(zero))

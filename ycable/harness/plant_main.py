@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from ground.config_file import ConfigError
@@ -32,6 +33,12 @@ def build_parser(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
         action="store_true",
         help="each quadrotor is a PX4-like vehicle on its MAVLink offboard port (udp 14580+N -> 14540+N); "
         "runs paced to the wall clock (times --speed) until stopped or --duration",
+    )
+    ap.add_argument(
+        "--exact-estimate",
+        action="store_true",
+        help="vehicle mode: the vehicles report their true state in their frames (no EKF error from "
+        "sim_estimate.toml [mocap]), for checks of the telemetry path against known positions",
     )
     ap.add_argument(
         "--com-of-loss-t",
@@ -90,6 +97,9 @@ def _run_vehicle_mode(args: argparse.Namespace, cfg: RunConfigs, sitl: SitlConfi
             guid = GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST if o.ardupilot_thrust_meaning == "thrust" else 0
             ardupilot = ArduPilotParams(guid, o.climb_rate_up_m_s, o.climb_rate_down_m_s)
         estimate = load_sim_estimate((args.config_dir / "sim_estimate.toml") if args.config_dir else None)
+        if args.exact_estimate:
+            estimate = replace(estimate, mocap_noise_m=0.0, mocap_estimator_sigma_h_m=0.0,
+                               mocap_estimator_sigma_v_m=0.0, gps_sigma_h_m=0.0, gps_sigma_v_m=0.0)  # fmt: skip
         server = VehicleModeServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, speed=args.speed,
                                    com_of_loss_t_s=args.com_of_loss_t, max_duration_s=args.duration,
                                    ardupilot=ardupilot, estimate=estimate)  # fmt: skip
