@@ -99,6 +99,13 @@ class Table:
             raise self.error(name, f"must be <= {le:g}, got {value:g}")
         return value
 
+    def integer(self, name: str, lo: int, hi: int, default: int | None = None) -> int:
+        """A whole number in [lo, hi] (TOML may write it 5 or 5.0; 5.5 is an error naming the key)."""
+        value = self.number(name, default, ge=lo, le=hi)
+        if value != int(value):
+            raise self.error(name, f"must be an integer, got {value:g}")
+        return int(value)
+
     def vector(self, name: str, size: int, default: Any = None) -> tuple[float, ...]:
         value = self.raw(name, REQUIRED if default is None else default)
         if not isinstance(value, (list, tuple)) or len(value) != size:

@@ -57,13 +57,6 @@ class MocapConfig:
     px4_params: tuple[tuple[str, float], ...] = ()  # what each PX4 sets for the setup, in file order
 
 
-def _integer(t: Table, name: str, lo: int, hi: int, default: int | None = None) -> int:
-    value = t.number(name, default, ge=lo, le=hi)
-    if value != int(value):
-        raise t.error(name, f"must be an integer, got {value:g}")
-    return int(value)
-
-
 def _origin(t: Table) -> LabOrigin:
     origin = LabOrigin(t.number("lat_deg", gt=-90, lt=90), t.number("lon_deg", ge=-180, le=180), t.number("alt_m"))
     t.done()
@@ -72,7 +65,7 @@ def _origin(t: Table) -> LabOrigin:
 
 def _imperfections(t: Table) -> Imperfections:
     imp = Imperfections(
-        seed=_integer(t, "seed", 0, 2**31 - 1, 0),
+        seed=t.integer("seed", 0, 2**31 - 1, 0),
         position_sigma_m=t.number("position_sigma_m", 0.0, ge=0, le=1),
         latency_s=t.number("latency_s", 0.0, ge=0, le=1),
         rate_hz=t.number("rate_hz", 0.0, ge=0, le=1000),
@@ -105,7 +98,7 @@ def load_mocap(path: str | Path | None = None) -> MocapConfig:
         attitude_std_rad=relay.number("attitude_std_rad", gt=0, le=math.pi),
         velocity_std_m_s=relay.number("velocity_std_m_s", gt=0, le=10),
         send_velocity=relay.boolean("send_velocity"),
-        quality=_integer(relay, "quality", 1, MAX_QUALITY),
+        quality=relay.integer("quality", 1, MAX_QUALITY),
         set_global_origin=relay.boolean("set_global_origin"),
         imperfections=_imperfections(root.table("imperfections", required=False)),
         px4_params=_px4_params(root.table("px4")),

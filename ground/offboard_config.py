@@ -96,13 +96,6 @@ class OffboardConfig:
         return vehicle.mass_kg * vehicle.gravity_m_s2 / vehicle.max_thrust_n
 
 
-def _integer(t: Table, name: str, lo: int, hi: int) -> int:
-    v = t.number(name, ge=lo, le=hi)
-    if v != int(v):
-        raise t.error(name, f"must be an integer, got {v:g}")
-    return int(v)
-
-
 def load_offboard(path: str | Path | None = None) -> OffboardConfig:
     path = Path(path) if path else CONFIG_DIR / "offboard.toml"
     root = Table(read_toml(path), path)
@@ -123,10 +116,10 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
         raise thr.error("hover_thrust", f'must be a number in (0, 1) or "model", got {hover_raw!r}')
     else:
         hover = thr.number("hover_thrust", gt=0, lt=1)
-    comp = _integer(link, "component_id", 1, 255)
-    hold = _integer(ap, "hold_mode", 0, 255)
-    attempts = _integer(mode, "mode_attempts", 1, 100)
-    bad = _integer(tel, "max_bad_samples", 1, 1000)
+    comp = link.integer("component_id", 1, 255)
+    hold = ap.integer("hold_mode", 0, 255)
+    attempts = mode.integer("mode_attempts", 1, 100)
+    bad = tel.integer("max_bad_samples", 1, 1000)
     cfg = OffboardConfig(
         setpoint_hz=link.number("setpoint_hz", ge=MIN_SETPOINT_HZ, le=1000),
         component_id=int(comp),

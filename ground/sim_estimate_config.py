@@ -32,13 +32,6 @@ class SimEstimateConfig:
     source_file: str = field(default="", compare=False)
 
 
-def _integer(t: Table, name: str, lo: int, hi: int) -> int:
-    v = t.number(name, ge=lo, le=hi)
-    if v != int(v):
-        raise t.error(name, f"must be an integer, got {v:g}")
-    return int(v)
-
-
 def load_sim_estimate(path: str | Path | None = None) -> SimEstimateConfig:
     path = Path(path) if path else CONFIG_DIR / "sim_estimate.toml"
     root = Table(read_toml(path), path)
@@ -50,7 +43,7 @@ def load_sim_estimate(path: str | Path | None = None) -> SimEstimateConfig:
         )
     cfg = SimEstimateConfig(
         source=root.string("source", choices=ESTIMATE_SOURCES),
-        seed=_integer(root, "seed", 0, 2**31 - 1),
+        seed=root.integer("seed", 0, 2**31 - 1),
         plant_origin=(lat, lon, alt),
         mocap_noise_m=mocap.number("noise_m", ge=0, le=1),
         mocap_accuracy_m=mocap.number("accuracy_m", gt=0, le=10),
@@ -62,8 +55,8 @@ def load_sim_estimate(path: str | Path | None = None) -> SimEstimateConfig:
         gps_sigma_v_m=gps.number("sigma_v_m", ge=0, le=100),
         gps_tau_s=gps.number("tau_s", gt=0),
         gps_step_s=gps.number("step_s", gt=0, le=10),
-        gps_fix_type=_integer(gps, "fix_type", 0, 8),
-        gps_satellites=_integer(gps, "satellites", 0, 255),
+        gps_fix_type=gps.integer("fix_type", 0, 8),
+        gps_satellites=gps.integer("satellites", 0, 255),
         source_file=str(path),
     )
     for t in (root, mocap, gps):
