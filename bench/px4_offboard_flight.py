@@ -134,6 +134,9 @@ def fly(args: argparse.Namespace) -> None:
     boot = [{"SIH_LOC_LAT0": h[0], "SIH_LOC_LON0": h[1], "SIH_LOC_H0": h[2]} for h in hs]
     if args.frame == "mocap":
         boot = [{**dict(CFG.px4_params), **b} for b in boot]
+    for item in args.px4_param:  # NAME=VALUE, at boot on both
+        name, value = item.split("=", 1)
+        boot = [{**b, name: float(value)} for b in boot]
     meta: dict[str, Any] = {"argv": sys.argv, "frame": args.frame, "gate": args.frame_gate, "homes": hs,
                             "first_instance": k,
                             "home_east_m": ned_from_geodetic(*hs[1], *hs[0])[1]}  # fmt: skip
@@ -333,6 +336,13 @@ def main() -> int:
     ap.add_argument("--home-east-m", type=float, default=0.0, help="vehicle 2's SIH home east of vehicle 1's")
     ap.add_argument("--scenario", default="scenario1")
     ap.add_argument("--offboard-gains", type=Path, default=None, help="fly this instead of configs/offboard_gains.toml")
+    ap.add_argument(
+        "--px4-param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a PX4 parameter set at boot on both instances (repeatable)",
+    )
     ap.add_argument("--first-instance", type=int, default=4, help="PX4 instances K and K+1 (system ids K+1, K+2)")
     ap.add_argument("--analyze", type=Path, default=None, help="only analyse this earlier flight's folder")
     args = ap.parse_args()

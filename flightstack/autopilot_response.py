@@ -13,7 +13,8 @@ this model says the autopilot has delivered of the commands so far, so that only
 Per xi channel (psi, x, y, z), discretised at the position-loop period with a zero-order hold:
 psi passes through (the autopilot flies yaw); x and y: ``exp(-tau_a s) w^2 / (s^2 + 2 zeta w s + w^2)``;
 z: ``exp(-tau_t s) / (tau_m s + 1)``. Each delay is a whole number of ticks (rounded, the measured
-delay plus half a tick for the position sample's age). The vehicle's linear drag (``drag_per_s``)
+delay plus half a tick for the position sample's age, plus ``estimate_delay_s``: the estimate the UDE
+reads shows the vehicle's motion that much later). The vehicle's linear drag (``drag_per_s``)
 is subtracted from x, y, z at the measured velocity: the drag is the vehicle's own damping, known,
 so the UDE should neither estimate nor cancel it.
 """
@@ -44,8 +45,9 @@ class AutopilotResponse:
         self.att_b = b[:, 0].copy()
         tau = model.thrust_time_constant_s
         self.thr_a = math.exp(-dt_s / tau) if tau > 0 else 0.0
-        self.n_att = delay_ticks(model.attitude_delay_s, dt_s)
-        self.n_thr = delay_ticks(model.thrust_delay_s, dt_s)
+        # the measured velocity the UDE compares with lags by the estimate's delay: so must the model
+        self.n_att = delay_ticks(model.attitude_delay_s + model.estimate_delay_s, dt_s)
+        self.n_thr = delay_ticks(model.thrust_delay_s + model.estimate_delay_s, dt_s)
         self.line = np.zeros((max(self.n_att, self.n_thr) + 1, 4))  # the commands of the last ticks
         self.head = 0
         self.att = np.zeros((2, 2))  # x, y: (acceleration, its rate)

@@ -21,7 +21,8 @@ MODEL_NAMES = ("px4", "ardupilot")
 @dataclass(frozen=True)
 class AutopilotModel:
     """How an autopilot follows SET_ATTITUDE_TARGET: attitude delay + 2nd order, thrust delay + 1st order;
-    and the vehicle's linear air drag (acceleration per unit velocity), which slows it whatever is commanded."""
+    the vehicle's linear air drag (acceleration per unit velocity), which slows it whatever is commanded;
+    and how late its position and velocity estimate shows what the vehicle did."""
 
     source: str
     attitude_delay_s: float
@@ -30,6 +31,7 @@ class AutopilotModel:
     thrust_delay_s: float
     thrust_time_constant_s: float
     drag_per_s: float = 0.0
+    estimate_delay_s: float = 0.0  # how far the position/velocity estimate (LOCAL_POSITION_NED) lags the vehicle
 
 
 @dataclass(frozen=True)
@@ -79,6 +81,7 @@ def _model(t: Table) -> AutopilotModel:
         thrust_delay_s=t.number("thrust_delay_s", ge=0, le=1),
         thrust_time_constant_s=t.number("thrust_time_constant_s", ge=0, le=10),
         drag_per_s=t.number("drag_per_s", ge=0, le=10),
+        estimate_delay_s=t.number("estimate_delay_s", ge=0, le=1),
     )
 
 

@@ -23,6 +23,7 @@ class SimEstimateConfig:
     mocap_estimator_sigma_v_m: float = 0.0
     mocap_estimator_corr_s: float = 0.45
     mocap_estimator_step_s: float = 0.01
+    mocap_estimator_delay_s: float = 0.0  # the estimate shows the vehicle this much later
     gps_sigma_h_m: float = 0.35
     gps_sigma_v_m: float = 0.6
     gps_tau_s: float = 100.0
@@ -51,6 +52,7 @@ def load_sim_estimate(path: str | Path | None = None) -> SimEstimateConfig:
         mocap_estimator_sigma_v_m=mocap.number("estimator_sigma_v_m", ge=0, le=1),
         mocap_estimator_corr_s=mocap.number("estimator_corr_s", gt=0, le=100),
         mocap_estimator_step_s=mocap.number("estimator_step_s", gt=0, le=1),
+        mocap_estimator_delay_s=mocap.number("estimator_delay_s", ge=0, le=1),
         gps_sigma_h_m=gps.number("sigma_h_m", ge=0, le=100),
         gps_sigma_v_m=gps.number("sigma_v_m", ge=0, le=100),
         gps_tau_s=gps.number("tau_s", gt=0),

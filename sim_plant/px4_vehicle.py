@@ -395,7 +395,9 @@ class Px4Vehicle(ServerOwner):
     def _local_position(self) -> mavlink.MAVLink_local_position_ned_message:
         """The estimate in the vehicle's own EKF frame (sim_plant.sim_estimate: its origin and its errors)."""
         self.estimate.advance_to(self.now_s)
-        p, v = self.estimate.local_ned_m(self.ctl.pos_ned_m), self.estimate.local_vel_ned_m_s(self.ctl.vel_ned_m_s)
+        est = self.estimate
+        pos, vel = est.delayed(self.ctl.pos_ned_m, self.ctl.vel_ned_m_s)  # EKF2's output lags the vehicle
+        p, v = est.local_ned_m(pos), est.local_vel_ned_m_s(vel)
         return mavlink.MAVLink_local_position_ned_message(self.server.time_boot_ms(), *map(float, p), *map(float, v))
 
     def _attitude_quaternion(self) -> mavlink.MAVLink_attitude_quaternion_message:

@@ -7,7 +7,8 @@ the frames, :mod:`flightstack.frame`):
 * ``source = "mocap"``: motion capture fed to the EKF; the local frame is the plant's (shared by both
   vehicles), white noise of ``mocap.noise_m`` per axis, plus the EKF's own wandering error (a critically
   damped second-order process per axis, 1 sigma ``estimator_sigma_h_m`` / ``_v_m``, autocorrelation
-  1/e after ``estimator_corr_s``; its rate is the velocity's error), seeded like the GPS bias;
+  1/e after ``estimator_corr_s``; its rate is the velocity's error), seeded like the GPS bias, and
+  ``estimator_delay_s`` late (the estimate of the state that long ago, as EKF2's output lags);
   ESTIMATOR_STATUS reports ``mocap.accuracy_m``.
   No GPS: no GPS_GLOBAL_ORIGIN or GPS_RAW_INT (REQUEST_MESSAGE of them is DENIED, as on PX4 without GPS).
 * ``source = "gps"``: the EKF origin is where the vehicle started (on the ground below its start point),
@@ -25,6 +26,7 @@ the frames, :mod:`flightstack.frame`):
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -60,6 +62,9 @@ class EstimateModel:
         self.ekf_rate_ned_m_s = self._ekf_w * self.ekf_sigma * self._rng.standard_normal(3)
         self._ekf_t_s = 0.0
         self._vel = np.zeros(3)
+        self._delay_s = 0.0 if self.gps else cfg.mocap_estimator_delay_s
+        self._history: deque[tuple[float, np.ndarray, np.ndarray]] = deque()  # (t, position, velocity)
+        self._now_s = 0.0
         self.h_acc_m = math.sqrt(2.0) * cfg.gps_sigma_h_m if self.gps else cfg.mocap_accuracy_m
         self.v_acc_m = cfg.gps_sigma_v_m if self.gps else cfg.mocap_accuracy_m
         self._local = np.zeros(3)
@@ -69,6 +74,7 @@ class EstimateModel:
         only moves forward)."""
         if not math.isfinite(t_s):
             return
+        self._now_s = max(self._now_s, float(t_s))
         if not self.gps:
             self._advance_ekf_error(t_s)
             return
@@ -89,6 +95,18 @@ class EstimateModel:
             v += step * (-2.0 * w * v - w * w * x) + q * math.sqrt(step) * self._rng.standard_normal(3)
             x += step * v
             self._ekf_t_s += step
+
+    def delayed(self, plant_ned_m: np.ndarray, plant_vel_ned_m_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The plant state ``estimator_delay_s`` ago (the newest sample at least that old; the oldest until
+        there is one), given the state now; the same arrays back without a delay."""
+        if self._delay_s <= 0:
+            return plant_ned_m, plant_vel_ned_m_s
+        h = self._history
+        h.append((self._now_s, np.array(plant_ned_m, dtype=float), np.array(plant_vel_ned_m_s, dtype=float)))
+        cutoff = self._now_s - self._delay_s
+        while len(h) > 1 and h[1][0] <= cutoff + 1e-9:
+            h.popleft()
+        return h[0][1], h[0][2]
 
     def local_vel_ned_m_s(self, plant_vel_ned_m_s: np.ndarray) -> np.ndarray:
         """The EKF's velocity of a plant velocity (the rate of its position error added; a reused buffer)."""

@@ -54,9 +54,8 @@ def test_scenario1_flies_end_to_end_and_agrees_with_real_px4(run_dir: Path) -> N
     """The stand-in (PX4's attitude structure, its EKF-on-mocap error, configs/sim_estimate.toml) against
     real PX4 SIH in the motion-capture setup (tests/data/px4_offboard_reference.toml): the formation-size
     error after the first 10 s of the mission, mean |.| and rms, each within the issue's factor. The max
-    is printed, not asserted: it is one extreme of one flight (real PX4's two flights: 13.6 and 18.0 cm),
-    and the stand-in's has come out 9-12 cm, a factor 1.1-2 below (its estimate error is Gaussian; real
-    EKF2 adds rarer, larger excursions)."""
+    is printed, not asserted: it is one extreme of one flight (real PX4's two flights: 13.6 and 18.0 cm;
+    the stand-in's 12.5 cm, 0.8 of their mean, in the run that set configs/sim_estimate.toml)."""
     s = summary(run_dir)
     ts = series(run_dir)
     t, err = ts["t_s"], ts["L_m"] - ts["L_d_m"]

@@ -180,3 +180,20 @@ def test_mocap_estimate_error_wanders_as_configured_and_its_rate_is_the_velocity
     other = EstimateModel(cfg, 1, START)  # the other vehicle: its own errors
     other.advance_to(5.0)
     assert not np.allclose(other.local_ned_m(zero), again.local_ned_m(zero))
+
+
+def test_mocap_estimate_shows_the_vehicle_estimator_delay_s_late() -> None:
+    """EKF2's output lags the vehicle (configs/sim_estimate.toml estimator_delay_s): the estimate of a vehicle
+    moving at 1 m/s is the position of that long ago; an exact estimate has no delay."""
+    cfg = replace(load_sim_estimate(), mocap_noise_m=0.0, mocap_estimator_sigma_h_m=0.0, mocap_estimator_sigma_v_m=0.0)
+    model = EstimateModel(cfg, 0, START)
+    got = []
+    for k in range(100):  # 1 s at 100 Hz, moving north at 1 m/s
+        t = 0.01 * k
+        model.advance_to(t)
+        pos, vel = model.delayed(np.array([t, 0.0, -1.0]), np.array([1.0, 0.0, 0.0]))
+        got.append(float(model.local_ned_m(pos)[0]))
+    assert got[-1] == pytest.approx(0.99 - cfg.mocap_estimator_delay_s, abs=1e-9)
+    exact = EstimateModel(replace(cfg, mocap_estimator_delay_s=0.0), 0, START)
+    exact.advance_to(0.5)
+    assert float(exact.delayed(np.array([0.5, 0.0, -1.0]), np.zeros(3))[0][0]) == 0.5

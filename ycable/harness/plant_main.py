@@ -99,7 +99,8 @@ def _run_vehicle_mode(args: argparse.Namespace, cfg: RunConfigs, sitl: SitlConfi
         estimate = load_sim_estimate((args.config_dir / "sim_estimate.toml") if args.config_dir else None)
         if args.exact_estimate:
             estimate = replace(estimate, mocap_noise_m=0.0, mocap_estimator_sigma_h_m=0.0,
-                               mocap_estimator_sigma_v_m=0.0, gps_sigma_h_m=0.0, gps_sigma_v_m=0.0)  # fmt: skip
+                               mocap_estimator_sigma_v_m=0.0, mocap_estimator_delay_s=0.0, gps_sigma_h_m=0.0,
+                               gps_sigma_v_m=0.0)  # fmt: skip
         server = VehicleModeServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, speed=args.speed,
                                    com_of_loss_t_s=args.com_of_loss_t, max_duration_s=args.duration,
                                    ardupilot=ardupilot, estimate=estimate)  # fmt: skip

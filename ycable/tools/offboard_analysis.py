@@ -210,12 +210,13 @@ def loops(gains: Gains, model: AutopilotModel, setpoint_hz: float, peer_delay_s:
         ch = gains.channels[channel]
         t_ude = max(gains.ude_time_constant(channel), ude_min_ticks * dt)
         if channel == "x":
-            w, z, d = model.attitude_natural_freq_rad_s, model.attitude_damping, model.attitude_delay_s
+            w, z = model.attitude_natural_freq_rad_s, model.attitude_damping
+            d = model.attitude_delay_s + model.estimate_delay_s  # the estimate's lag is in the loop too
             nominal = Response(delay_ticks(d, dt) * dt, natural_freq_rad_s=w, damping=z)
             plant = Response(d + dt + error.delay_s, natural_freq_rad_s=w * error.freq_scale,
                              damping=max(0.05, z + error.damping_delta))  # fmt: skip
         else:
-            tau, d = model.thrust_time_constant_s, model.thrust_delay_s
+            tau, d = model.thrust_time_constant_s, model.thrust_delay_s + model.estimate_delay_s
             nominal = Response(delay_ticks(d, dt) * dt, time_constant_s=tau)
             plant = Response(d + dt + error.delay_s, time_constant_s=tau / error.freq_scale)
         g_m = nominal if lag_aware else UNITY
