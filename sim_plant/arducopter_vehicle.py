@@ -55,6 +55,7 @@ class ArduCopterVehicle(Px4Vehicle):
     MODE_NAMES = MODE_NAMES
     # AC_AttitudeControl's structure and stock gains (sim_plant/ardupilot_attitude_control.py)
     ATTITUDE_CONTROL = "ardupilot"
+    TAKES_OFF = False  # ArduPilot's NAV_TAKEOFF (GUIDED, relative altitude) is not simulated
 
     def __init__(self, *args: object, guid_options: int = 0, climb_up_m_s: float = 2.5,
                  climb_down_m_s: float = 1.5, **kwargs: object) -> None:  # fmt: skip

@@ -90,6 +90,7 @@ log = logging.getLogger(__name__)
 
 CUSTOM_MODE_POSCTL = PX4_CUSTOM_MODE_POSCTL
 CUSTOM_MODE_HOLD = PX4_CUSTOM_MODE_HOLD
+MAX_TAKEOFF_HEIGHT_M = 100.0  # a NAV_TAKEOFF further above home is taken for a bad altitude
 CUSTOM_MODE_OFFBOARD = PX4_CUSTOM_MODE_OFFBOARD
 HOLD_MODES = (CUSTOM_MODE_POSCTL, CUSTOM_MODE_HOLD)
 
@@ -148,6 +149,7 @@ class Px4Vehicle(ServerOwner):
     MODE_NAMES = {CUSTOM_MODE_POSCTL: "POSCTL", CUSTOM_MODE_HOLD: "AUTO.LOITER", CUSTOM_MODE_OFFBOARD: "OFFBOARD"}
     # whose attitude loop flies the setpoints (OnboardController, configs/autopilot_attitude.toml)
     ATTITUDE_CONTROL = "px4"
+    TAKES_OFF = True  # MAV_CMD_NAV_TAKEOFF with PX4's meaning (param7: altitude AMSL)
 
     def __init__(
         self,
@@ -200,6 +202,7 @@ class Px4Vehicle(ServerOwner):
         srv.commands.on(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, lambda p, a: self._cmd_arm_disarm(p))
         srv.commands.on(mavlink.MAV_CMD_DO_SET_MODE, lambda p, a: self._cmd_set_mode(p))
         srv.commands.on(mavlink.MAV_CMD_DO_GRIPPER, lambda p, a: self._cmd_gripper(p))
+        srv.commands.on(mavlink.MAV_CMD_NAV_TAKEOFF, lambda p, a: self._cmd_takeoff(p))
         srv.handlers["SET_ATTITUDE_TARGET"] = lambda m, a: self._on_set_attitude_target(m)
         srv.handlers["PARAM_REQUEST_READ"] = self._on_param_request_read
 
@@ -311,6 +314,25 @@ class Px4Vehicle(ServerOwner):
             self._set_mode(CUSTOM_MODE_HOLD)
         else:
             return mavlink.MAV_RESULT_UNSUPPORTED
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_takeoff(self, p: list[float]) -> int:
+        """MAV_CMD_NAV_TAKEOFF as PX4: param7 an altitude AMSL; straight up (or down) to it, here, then hold.
+
+        PX4 flies AUTO.TAKEOFF and switches to AUTO.LOITER at the altitude; this vehicle holds the new
+        height at once (reported as AUTO.LOITER throughout). Refused disarmed, and for a non-finite or
+        implausible altitude (PX4 would use MIS_TAKEOFF_ALT for NaN; nothing here relies on that).
+        """
+        if not self.TAKES_OFF:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if not self.armed:
+            return mavlink.MAV_RESULT_DENIED
+        home = self._home_position()
+        height_m = float(p[6]) - home.altitude * 1e-3  # metres above home
+        if not (math.isfinite(height_m) and 0.0 < height_m <= MAX_TAKEOFF_HEIGHT_M):
+            return mavlink.MAV_RESULT_DENIED
+        self._set_mode(CUSTOM_MODE_HOLD)  # holds here (captured if it was not holding already) ...
+        self.ctl.hold_xi[3] = self.home_ned_m[2] - height_m  # ... at the new height (plant frame, NED)
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_gripper(self, p: list[float]) -> int:

@@ -239,11 +239,11 @@ def test_telemetry_rates_interval_and_autopilot_version(rig: Rig) -> None:
     c.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, -1)
     c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, math.nan)
-    c.command(mavlink.MAV_CMD_NAV_TAKEOFF)
+    c.command(mavlink.MAV_CMD_DO_SET_ROI_LOCATION)
     rig.service_only()
     assert c.acks(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL) == [mavlink.MAV_RESULT_ACCEPTED] * 2
     assert c.acks(mavlink.MAV_CMD_REQUEST_MESSAGE) == [mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED]
-    assert c.acks(mavlink.MAV_CMD_NAV_TAKEOFF) == [mavlink.MAV_RESULT_UNSUPPORTED]
+    assert c.acks(mavlink.MAV_CMD_DO_SET_ROI_LOCATION) == [mavlink.MAV_RESULT_UNSUPPORTED]
     av = c.of_type("AUTOPILOT_VERSION")
     assert len(av) == 1
     for bit in (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2, mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET):
@@ -282,11 +282,38 @@ def test_command_int_is_answered_like_command_long(rig: Rig) -> None:
     rig.service_only()
     assert c.acks(mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == [mavlink.MAV_RESULT_ACCEPTED]
     assert rig.vehicles[0].armed and not rig.vehicles[1].armed
-    unknown = mavlink.MAVLink_command_int_message(c.sysid, 1, 0, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0,
-                                                  0.0, 0.0, 0.0, 0.0, 0, 0, -5.0)  # fmt: skip
-    c.send(unknown)
+    # z is param7: NAV_TAKEOFF's altitude (AMSL; the mocap home is at altitude 0): -5 m is refused, 2 m taken
+    for z, result in ((-5.0, mavlink.MAV_RESULT_DENIED), (2.0, mavlink.MAV_RESULT_ACCEPTED)):
+        takeoff = mavlink.MAVLink_command_int_message(c.sysid, 1, 0, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0,
+                                                      0.0, 0.0, 0.0, math.nan, 0, 0, z)  # fmt: skip
+        c.send(takeoff)
+        rig.service_only()
+        assert c.acks(mavlink.MAV_CMD_NAV_TAKEOFF)[-1] == result
+
+
+def test_takeoff_climbs_both_vehicles_to_the_altitude_and_holds(rig: Rig) -> None:
+    """NAV_TAKEOFF as PX4 takes it (param7: altitude AMSL): refused disarmed or with a NaN altitude; armed,
+    both vehicles climb from their 1 m to 2.5 m above home with the payload and hold there in AUTO.LOITER."""
+    home_alt_m = 0.0  # the mocap estimate's HOME_POSITION altitude, as PX4 without GPS reports it
+    c0 = rig.clients[0]
+    c0.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, home_alt_m + 2.5)
     rig.service_only()
-    assert c.acks(mavlink.MAV_CMD_NAV_TAKEOFF) == [mavlink.MAV_RESULT_UNSUPPORTED]
+    assert c0.acks(mavlink.MAV_CMD_NAV_TAKEOFF) == [mavlink.MAV_RESULT_DENIED]  # disarmed
+    rig.arm_all()
+    c0.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+    rig.service_only()
+    assert c0.acks(mavlink.MAV_CMD_NAV_TAKEOFF)[-1] == mavlink.MAV_RESULT_DENIED  # no altitude
+    start = [rig.plant.pos_ned(i).copy() for i in range(2)]
+    for c in rig.clients:
+        c.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, home_alt_m + 2.5)
+    rig.service_only()
+    assert [c.acks(mavlink.MAV_CMD_NAV_TAKEOFF)[-1] for c in rig.clients] == [mavlink.MAV_RESULT_ACCEPTED] * 2
+    rig.run(10.0)
+    for i in range(2):
+        p = rig.plant.pos_ned(i)
+        assert p[2] == pytest.approx(-2.5, abs=0.1)  # home is the ground (z = 0) below the start
+        assert np.hypot(*(p[:2] - start[i][:2])) < 0.2  # straight up
+        assert rig.vehicles[i].custom_mode == CUSTOM_MODE_HOLD
 
 
 def test_hold_baseline_both_vehicles(rig: Rig) -> None:
