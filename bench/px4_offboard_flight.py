@@ -44,7 +44,7 @@ sys.path.insert(0, str(REPO / "tests"))
 sys.path.insert(0, str(REPO))
 os.environ.setdefault("MAVLINK20", "1")
 
-from px4_sitl import OFFBOARD_PORT_BASE, SKIP_REASON, px4_dir, px4_sih  # noqa: E402
+from px4_sitl import OFFBOARD_PORT_BASE, SKIP_REASON, px4_dir, px4_sih, sih_homes  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 from ground.geodesy import ned_from_geodetic  # noqa: E402
@@ -66,13 +66,8 @@ def say(*a: object) -> None:
 
 
 def homes(east_m: float) -> list[tuple[float, float, float]]:
-    """Vehicle 1 at the lab origin, vehicle 2 at the float32 longitude nearest ``east_m`` east (SIH_LOC_* are
-    float32: one step is 7.2 cm here)."""
-    lat, lon0, alt = (float(np.float32(v)) for v in (CFG.origin.lat_deg, CFG.origin.lon_deg, CFG.origin.alt_m))
-    step = float(np.spacing(np.float32(lon0)))
-    step_m = ned_from_geodetic(lat, lon0 + step, alt, lat, lon0, alt)[1]
-    lon1 = float(np.float32(lon0) + np.float32(round(east_m / step_m) * step))
-    return [(lat, lon0, alt), (lat, lon1, alt)]
+    """Vehicle 1 at the lab origin, vehicle 2 ``east_m`` east of it, as PX4's float32 SIH_LOC_* hold them."""
+    return sih_homes(CFG.origin.lat_deg, CFG.origin.lon_deg, CFG.origin.alt_m, east_m)
 
 
 class TruthListener(threading.Thread):

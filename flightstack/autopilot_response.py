@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from flightstack.loop_gains import zoh
+from flightstack.loop_gains import second_order_zoh
 from ground.offboard_gains import AutopilotModel
 
 
@@ -41,8 +41,7 @@ class AutopilotResponse:
         if not dt_s > 0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
         w, z = model.attitude_natural_freq_rad_s, model.attitude_damping
-        self.att_a, b = zoh(np.array([[0.0, 1.0], [-w * w, -2 * z * w]]), np.array([[0.0], [w * w]]), dt_s)
-        self.att_b = b[:, 0].copy()
+        self.att_a, self.att_b = second_order_zoh(w, z, dt_s)
         tau = model.thrust_time_constant_s
         self.thr_a = math.exp(-dt_s / tau) if tau > 0 else 0.0
         # the measured velocity the UDE compares with lags by the estimate's delay: so must the model

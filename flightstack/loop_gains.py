@@ -25,6 +25,15 @@ def zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray
     return e[:n, :n].copy(), e[:n, n:].copy()
 
 
+def second_order_zoh(w_rad_s: float, zeta: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """ZOH of y'' = w^2 (u - y) - 2 zeta w y' with state (y, y'): (A_d, b_d) with b_d a vector.
+
+    Remark 3's command filter and the autopilot's attitude response (flightstack.autopilot_response)."""
+    ad, bd = zoh(np.array([[0.0, 1.0], [-w_rad_s * w_rad_s, -2 * zeta * w_rad_s]]),
+                 np.array([[0.0], [w_rad_s * w_rad_s]]), dt)  # fmt: skip
+    return ad, bd[:, 0].copy()
+
+
 @dataclass(frozen=True)
 class LoopGains:
     """Table 3 as arrays (xi: psi, x, y, z; eta: phi, theta), limits in SI units, the command filter."""
@@ -49,7 +58,7 @@ class LoopGains:
 def loop_gains(gains: Gains, vehicle: VehicleParams, dt_att_s: float) -> LoopGains:
     ch = gains.channels
     w, z = gains.att_ref_freq_rad_s, gains.att_ref_damping
-    ad, bd = zoh(np.array([[0.0, 1.0], [-w * w, -2 * z * w]]), np.array([[0.0], [w * w]]), dt_att_s)
+    ad, bd = second_order_zoh(w, z, dt_att_s)
     return LoopGains(
         kp_xi=np.array([ch[c].kp for c in XI_CHANNELS]),
         kd_xi=np.array([ch[c].kd for c in XI_CHANNELS]),
@@ -65,7 +74,7 @@ def loop_gains(gains: Gains, vehicle: VehicleParams, dt_att_s: float) -> LoopGai
         filt_w2=w * w,
         filt_2zw=2.0 * z * w,
         filt_ad=ad,
-        filt_bd=bd[:, 0].copy(),
+        filt_bd=bd,
     )
 
 

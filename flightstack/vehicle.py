@@ -88,6 +88,7 @@ class FlightStack:
         # --- per-tick values, kept for telemetry ---
         self.xi = np.zeros(4)
         self.xi_dot = np.zeros(4)
+        self._vel_ned = self.xi_dot[1:]  # x', y', z': a view, the velocity the response's drag term reads
         self.euler_dot = np.zeros(3)
         self.xi_d = np.zeros(4)
         self.xi_d_dot = np.zeros(4)
@@ -241,11 +242,13 @@ class FlightStack:
         if self._ude_masked:
             self.f_hat_xi *= self.ude_xi_mask
             np.subtract(self.u_t + self.u_c, self.f_hat_xi, out=self.u_xi)
-        if self.response is not None and bool(np.isfinite(self.u_xi).all()):
+        if self.response is not None and all(math.isfinite(v) for v in self.u_xi):
             # lag-aware UDE: integrate what the autopilot delivers of u (plus f_hat), not u itself:
-            # robust_input added (u + f_hat) dt, so add (delivered - u) dt
-            self.response.step(self.u_xi, self.xi_dot[1:], self._delivered)
-            self.ude_xi_int += (self._delivered - self.u_xi) * self.dt_pos_s
+            # robust_input added (u + f_hat) dt, so add (delivered - u) dt (in place: a tick allocates nothing)
+            self.response.step(self.u_xi, self._vel_ned, self._delivered)
+            self._delivered -= self.u_xi
+            self._delivered *= self.dt_pos_s
+            self.ude_xi_int += self._delivered
         laws.command_conversion(
             self.u_xi, self._euler, self.mass, self.g, self.thrust_min, self.thrust_max, self.max_tilt, self.conv
         )

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from ground.config_file import CONFIG_DIR, Table, read_toml
@@ -31,6 +31,11 @@ class SimEstimateConfig:
     gps_fix_type: int = 3
     gps_satellites: int = 14
     source_file: str = field(default="", compare=False)
+
+    def exact(self) -> SimEstimateConfig:
+        """The same frames without any error or lag: the vehicles report their true state in their frames."""
+        return replace(self, mocap_noise_m=0.0, mocap_estimator_sigma_h_m=0.0, mocap_estimator_sigma_v_m=0.0,
+                       mocap_estimator_delay_s=0.0, gps_sigma_h_m=0.0, gps_sigma_v_m=0.0)  # fmt: skip
 
 
 def load_sim_estimate(path: str | Path | None = None) -> SimEstimateConfig:

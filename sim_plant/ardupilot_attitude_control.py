@@ -35,6 +35,7 @@ import numpy as np
 from ground.airframe import allocation_matrix
 from ground.autopilot_attitude import ArduCopterAttitudeParams
 from ground.config import VehicleParams
+from sim_plant.motor_output import MotorOutput
 from sim_plant.px4_attitude_control import Quat, canonical, qinv, qmul
 
 RP_ACCEL_MIN, RP_ACCEL_MAX = math.radians(40.0), math.radians(720.0)  # AC_ATTITUDE_ACCEL_RP_CONTROLLER_*
@@ -132,11 +133,8 @@ class ArduCopterAttitudeControl:
         self.scale = tuple(
             REFERENCE_ACCEL_RAD_S2[k] / (float(ours[k] @ np.array(mix[k])) / vehicle.inertia_kg_m2[k]) for k in range(3)
         )
-        plant_tau = 0.0 if vehicle.rotor.ideal else vehicle.rotor.time_constant_s
-        self.motor_tau_s = max(p.motor_tau_s - plant_tau, 0.0)
-        self.motor_alpha = 1.0 if self.motor_tau_s == 0.0 else 1.0 - math.exp(-dt / self.motor_tau_s)
+        self.motors = MotorOutput(vehicle, p.motor_tau_s, dt)
         self.u = np.zeros(4)
-        self.u_motor = np.zeros(4)
         self.reset((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), 0.0)
 
     def reset(self, omega_b: tuple[float, float, float], q: Quat, thrust: float) -> None:
@@ -152,7 +150,7 @@ class ArduCopterAttitudeControl:
         self.thrust_cmd = thrust
         self.fifo: list[tuple[Quat, float]] = [(q, thrust)] * (self.delay_ticks + 1)
         self.u[:] = thrust
-        self.u_motor[:] = thrust
+        self.motors.reset(thrust)
 
     def update(self, q: Quat, omega_b: tuple[float, float, float], q_sp: Quat, thrust_sp: float,
                delayed: bool = True) -> bool:  # fmt: skip
@@ -165,7 +163,7 @@ class ArduCopterAttitudeControl:
         thrust_sp = min(max(thrust_sp, 0.0), 1.0)
         torque = self._rate_control(omega_b)
         self._mix(torque, self.thrust_cmd)
-        self.u_motor += self.motor_alpha * (self.u - self.u_motor)
+        self.motors.step(self.u)
         self.fifo.append((q_sp, thrust_sp))
         del self.fifo[0]
         sp = self.fifo[0] if delayed else self.fifo[-1]
@@ -173,8 +171,14 @@ class ArduCopterAttitudeControl:
         self.thrust_cmd = sp[1]
         return True
 
+    @property
+    def u_motor(self) -> np.ndarray:
+        """After the motor lag: the thrust fractions the plant is asked for."""
+        return self.motors.u_motor
+
     def plant_commands(self, out: np.ndarray) -> None:
-        np.sqrt(np.clip(self.u_motor, 0.0, 1.0), out=out)
+        """The plant's normalized rotor-speed commands (:meth:`MotorOutput.plant_commands`)."""
+        self.motors.plant_commands(out)
 
     def _rate_control(self, gyro: tuple[float, float, float]) -> list[float]:
         out = [0.0, 0.0, 0.0]

@@ -45,6 +45,7 @@ import numpy as np
 from ground.airframe import allocation_matrix
 from ground.autopilot_attitude import Px4AttitudeParams
 from ground.config import VehicleParams
+from sim_plant.motor_output import MotorOutput
 
 I_FACTOR_RATE_RAD_S = math.radians(400.0)  # RateControl::updateIntegral
 MINIMUM_YAW_MARGIN = 0.15  # ControlAllocationSequentialDesaturation.hpp
@@ -193,14 +194,11 @@ class Px4AttitudeControl:
         self.mix_list = self.mix.tolist()
         self.eff = np.linalg.pinv(self.mix)  # allocated [roll, pitch, yaw, thrust_z] of a motor vector
         self.scale = torque_scale(p, vehicle)
-        plant_tau = 0.0 if vehicle.rotor.ideal else vehicle.rotor.time_constant_s
-        self.motor_tau_s = max(p.sih_t_tau - plant_tau, 0.0)
-        self.motor_alpha = 1.0 if self.motor_tau_s == 0.0 else 1.0 - math.exp(-dt / self.motor_tau_s)
+        self.motors = MotorOutput(vehicle, p.sih_t_tau, dt)
         # setpoint FIFO: setpoint_delay_s worth of ticks (0: this tick's setpoint)
         self.delay_ticks = int(round(p.setpoint_delay_s * p.loop_rate_hz))
         self.output_delay_ticks = int(round(p.output_delay_s * p.loop_rate_hz))
         self.u = np.zeros(4)  # allocator outputs [0, 1]
-        self.u_motor = np.zeros(4)  # after the motor lag: thrust fractions the plant is asked for
         self.reset((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), 0.0)
 
     def reset(self, omega_b: tuple[float, float, float], q: Quat, thrust: float) -> None:
@@ -219,7 +217,7 @@ class Px4AttitudeControl:
         self.torque = [0.0, 0.0, 0.0]
         self.fifo: list[tuple[Quat, float]] = [(q, thrust)] * (self.delay_ticks + 1)
         self.u[:] = thrust
-        self.u_motor[:] = thrust
+        self.motors.reset(thrust)
         self.out_fifo = [self.u.copy() for _ in range(self.output_delay_ticks)]
 
     # --- one tick ---------------------------------------------------------------------------------------
@@ -244,7 +242,7 @@ class Px4AttitudeControl:
         self._allocate(torque, self.thrust_cmd)
         self.out_fifo.append(self.u.copy())
         u_out = self.out_fifo.pop(0)
-        self.u_motor += self.motor_alpha * (u_out - self.u_motor)
+        self.motors.step(u_out)
         self.fifo.append((q_sp, thrust_sp))
         del self.fifo[0]
         sp = self.fifo[0] if delayed else self.fifo[-1]
@@ -252,9 +250,14 @@ class Px4AttitudeControl:
         self.thrust_cmd = sp[1]  # travels with the rate setpoint (vehicle_rates_setpoint.thrust_body)
         return True
 
+    @property
+    def u_motor(self) -> np.ndarray:
+        """After the motor lag: the thrust fractions the plant is asked for."""
+        return self.motors.u_motor
+
     def plant_commands(self, out: np.ndarray) -> None:
-        """The plant's normalized rotor-speed commands: sqrt of the thrust fractions (thrust ~ speed^2)."""
-        np.sqrt(np.clip(self.u_motor, 0.0, 1.0), out=out)
+        """The plant's normalized rotor-speed commands (:meth:`MotorOutput.plant_commands`)."""
+        self.motors.plant_commands(out)
 
     # --- the stages -----------------------------------------------------------------------------------
     def _filter_gyro(self, omega_b: tuple[float, float, float]) -> None:

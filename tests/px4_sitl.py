@@ -43,8 +43,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from pymavlink import mavutil
 
+from ground.geodesy import ned_from_geodetic
 from mavlink_bridge.autopilot import decode_param_value, encode_param_value
 
 PX4_DIR_ENV = "YCABLE_PX4_DIR"
@@ -260,6 +262,17 @@ def _wait_ready(h: Px4Instance, t_start: float, timeout_s: float) -> None:
         elif kind == "LOCAL_POSITION_NED":
             position = True
     h.ready_s = time.monotonic() - t_start
+
+
+def sih_homes(lat_deg: float, lon_deg: float, alt_m: float, east_m: float) -> list[tuple[float, float, float]]:
+    """Two SIH homes (SIH_LOC_LAT0, _LON0, _H0), the second ``east_m`` east of the first, as PX4 stores them:
+    the parameters are float32, so both are float32 values and the second longitude is the float32 nearest
+    ``east_m`` east (one step is about 7 cm here). The true offset: ned_from_geodetic of the two."""
+    lat, lon0, alt = (float(np.float32(v)) for v in (lat_deg, lon_deg, alt_m))
+    step = float(np.spacing(np.float32(lon0)))
+    step_m = ned_from_geodetic(lat, lon0 + step, alt, lat, lon0, alt)[1]
+    lon1 = float(np.float32(lon0) + np.float32(round(east_m / step_m) * step))
+    return [(lat, lon0, alt), (lat, lon1, alt)]
 
 
 @contextmanager

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import pytest
 from processes import REPO, stop
-from px4_sitl import SKIP_REASON, Px4Instance, px4_dir, px4_sih
+from px4_sitl import SKIP_REASON, Px4Instance, px4_dir, px4_sih, sih_homes
 from pymavlink import mavutil
 
 from ground.geodesy import ned_from_geodetic
@@ -42,11 +42,8 @@ MAV = mavutil.mavlink
 CFG = load_mocap()
 # SIH_LOC_* are float32 parameters: the homes are float32 values. Instance 0 at the lab origin (the
 # stock SIH home), instance 1 14 float32 steps of longitude east: 1.008 m (one step is 7.2 cm here).
-HOME_LAT = float(np.float32(CFG.origin.lat_deg))
-HOME0_LON = float(np.float32(CFG.origin.lon_deg))
-EAST_STEPS = 14
-HOME1_LON = float(np.float32(HOME0_LON) + np.float32(EAST_STEPS * float(np.spacing(np.float32(HOME0_LON)))))
-HOME_ALT = float(np.float32(CFG.origin.alt_m))
+(HOME_LAT, HOME0_LON, HOME_ALT), (_, HOME1_LON, _) = sih_homes(CFG.origin.lat_deg, CFG.origin.lon_deg,
+                                                               CFG.origin.alt_m, 1.0)  # fmt: skip
 TRUE_EAST_M = ned_from_geodetic(HOME_LAT, HOME1_LON, HOME_ALT, HOME_LAT, HOME0_LON, HOME_ALT)[1]
 
 HOVER_ALT_M = 2.0

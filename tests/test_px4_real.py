@@ -12,14 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from px4_sitl import SKIP_REASON, px4_dir, px4_sih
+from px4_sitl import SKIP_REASON, px4_dir, px4_sih, sih_homes
 
 from flightstack.autopilot_checks import check
 from flightstack.frame import FormationFrame
 from flightstack.telemetry_monitor import TelemetryMonitor
 from flightstack.vehicle import Measurements
 from ground.config import load_vehicle
-from ground.geodesy import geodetic_from_ned, ned_from_geodetic
+from ground.geodesy import ned_from_geodetic
 from ground.offboard_config import load_offboard
 from ground.peer_packet import PeerPacket
 from mavlink_bridge.autopilot import Dialect
@@ -92,8 +92,7 @@ def test_two_real_ekf_origins_1_m_apart_are_reconciled(tmp_path: Path) -> None:
     within the accuracy both report (ESTIMATOR_STATUS, GPS_RAW_INT). SIH_LOC_LON0 is a float32 parameter
     (7 cm steps here): the expected offset is computed from the values PX4 stores."""
     lat0, lon0, h0 = 47.397742, 8.545594, 489.4
-    lat_f, lon_f = float(np.float32(lat0)), float(np.float32(lon0))
-    lon2_f = float(np.float32(geodetic_from_ned(0.0, 1.0, 0.0, lat_f, lon_f, h0)[1]))
+    (lat_f, lon_f, _), (_, lon2_f, _) = sih_homes(lat0, lon0, h0, 1.0)
     expect_east_m = ned_from_geodetic(lat_f, lon2_f, h0, lat_f, lon_f, h0)[1]
     assert abs(expect_east_m - 1.0) < 0.08  # the nearest float32 longitude
     boot = [{"SIH_LOC_LAT0": lat0, "SIH_LOC_LON0": lon0, "SIH_LOC_H0": h0},

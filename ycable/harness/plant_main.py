@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 from ground.config_file import ConfigError
@@ -98,9 +97,7 @@ def _run_vehicle_mode(args: argparse.Namespace, cfg: RunConfigs, sitl: SitlConfi
             ardupilot = ArduPilotParams(guid, o.climb_rate_up_m_s, o.climb_rate_down_m_s)
         estimate = load_sim_estimate((args.config_dir / "sim_estimate.toml") if args.config_dir else None)
         if args.exact_estimate:
-            estimate = replace(estimate, mocap_noise_m=0.0, mocap_estimator_sigma_h_m=0.0,
-                               mocap_estimator_sigma_v_m=0.0, mocap_estimator_delay_s=0.0, gps_sigma_h_m=0.0,
-                               gps_sigma_v_m=0.0)  # fmt: skip
+            estimate = estimate.exact()
         server = VehicleModeServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, speed=args.speed,
                                    com_of_loss_t_s=args.com_of_loss_t, max_duration_s=args.duration,
                                    ardupilot=ardupilot, estimate=estimate)  # fmt: skip

@@ -85,7 +85,6 @@ class AutopilotLink:
         self._params_since_s: float | None = None  # when the autopilot was found: the read timeout runs from here
         self.home_ned_m: tuple[float, float, float] | None = None  # HOME_POSITION in the autopilot's local frame
         self.home_alt_amsl_m = math.nan  # HOME_POSITION's altitude (PX4's take-off altitude is AMSL)
-        self.takeoff_height_m = 0.0  # CMD_TAKEOFF climbs this high above home (set by the controller)
         self.takeoff_accepted = False  # MAV_CMD_NAV_TAKEOFF was ACKed ACCEPTED
         self._home_asked_s = -math.inf
         self._origin_asked_s = -math.inf
@@ -278,7 +277,7 @@ class AutopilotLink:
             if not math.isfinite(self.home_alt_amsl_m):
                 log.warning("vehicle %d: no HOME_POSITION yet: take-off not sent", self.vehicle_id)
                 return
-            params = self.dialect.takeoff_params(self.home_alt_amsl_m, self.takeoff_height_m)
+            params = self.dialect.takeoff_params(self.home_alt_amsl_m, self.ocfg.takeoff_height_m)
             msg = ap.command_long(*self.target, M.MAV_CMD_NAV_TAKEOFF, params)
         else:
             params = self.dialect.offboard_params() if cmd == CMD_OFFBOARD else self.dialect.hold_params()

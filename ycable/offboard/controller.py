@@ -246,7 +246,7 @@ class VehicleController:
         link.request_home(now_s)
         if link.home_ned_m is None:
             return "no HOME_POSITION from the autopilot yet"
-        height_m = link.home_ned_m[2] - float(self.tel.pos_ned_m[2])  # NED: up is -z
+        height_m = self._height_above_home_m(link.home_ned_m)
         floor_m = self.settings.ocfg.min_engage_height_m
         if height_m < floor_m:
             return f"lower than {floor_m:g} m above home (the engage height): take off first"
@@ -295,14 +295,17 @@ class VehicleController:
                      "the peer %.3f m", self.vehicle_id, n["source"], n["relative_error_m"], n["threshold_m"],
                      n["distance_m"])  # fmt: skip
 
+    def _height_above_home_m(self, home_ned_m: tuple[float, float, float]) -> float:
+        """The latest position's height above the autopilot's home, both in the autopilot's own frame."""
+        return home_ned_m[2] - float(self.tel.pos_ned_m[2])  # NED: up is -z
+
     def _takeoff_problem(self) -> str:
-        """Not yet steady at the take-off height above home ("" once there); the height rides on the link."""
-        link, o = self.link, self.settings.ocfg
-        link.takeoff_height_m = o.takeoff_height_m
-        if link.home_ned_m is None or not self.have_meas:
+        """Not yet steady at the take-off height above home ("" once there)."""
+        home, o = self.link.home_ned_m, self.settings.ocfg
+        if home is None or not self.have_meas:
             return "no HOME_POSITION or position yet"
-        height_m = link.home_ned_m[2] - float(self.meas.pos_ned_m[2])
-        climb_m_s = -float(self.meas.vel_ned_m_s[2])
+        height_m = self._height_above_home_m(home)
+        climb_m_s = -float(self.tel.vel_ned_m_s[2])
         if height_m < o.takeoff_height_m - o.takeoff_tolerance_m or abs(climb_m_s) > o.takeoff_settled_m_s:
             return f"climbing to {o.takeoff_height_m:g} m above home"  # one text: the log says it once
         return ""
