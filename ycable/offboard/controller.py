@@ -311,6 +311,11 @@ class VehicleController:
         return ""
 
     def _position_loop(self, now_s: float, engaged_now: bool, status: int) -> None:
+        if self.mission is not None and not self.sup.engaged:
+            # until vehicle 1 flies the formation its reference stays where it is: the tracking term it
+            # publishes, which vehicle 2 flies under (44), must not pull towards a stale anchor (after a
+            # take-off, the ground it started on) if vehicle 2 engages first
+            self.mission.anchor(self.meas.pos_ned_m)
         if engaged_now or not self._fs_started:
             # engaging: the UDE starts from what the autopilot's own loop has flown (vehicle 1's
             # reference is anchored there too); before that the loop runs only for the peer packet
