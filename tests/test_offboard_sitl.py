@@ -54,7 +54,7 @@ def test_scenario1_flies_end_to_end_and_agrees_with_real_px4(run_dir: Path) -> N
     """The stand-in (PX4's attitude structure, its EKF-on-mocap error, configs/sim_estimate.toml) against
     real PX4 SIH in the motion-capture setup (tests/data/px4_offboard_reference.toml): the formation-size
     error after the first 10 s of the mission, mean |.| and rms, each within the issue's factor. The max
-    is printed, not asserted: it is one extreme of one flight (real PX4's two flights: 13.6 and 18.0 cm;
+    is printed, not asserted: it is one extreme of one flight (real PX4's three flights: 13.6-21.1 cm;
     the stand-in's has come out 12.5-21 cm)."""
     s = summary(run_dir)
     ts = series(run_dir)
