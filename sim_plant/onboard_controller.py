@@ -16,10 +16,8 @@ capture) and returns the four motor commands.
   and the attitude imply), so a failsafe hold starts already compensating the cable pull.
 * ``hold()``: hold the position and yaw captured by ``capture_hold`` with the paper's
   single-vehicle law and a constant reference (``tracking_term`` + ``robust_input`` (PD + UDE) +
-  ``command_conversion``); its thrust and tilt, with the held yaw, are then flown through the same
-  autopilot attitude controller (without the MAVLink receipt delay: PX4's own position loop makes
-  that setpoint), as real PX4 flies its position loop's attitude setpoints. Legacy: the project's
-  attitude loop, as before.
+  ``command_conversion``), then the project's own attitude loop, started afresh at the switch (the
+  autopilot's attitude structure with Table 3's position gains was too close to its margins).
 
 Constants come from the flight stack's configs (:func:`flightstack.loop_gains.loop_gains`) and
 ``configs/autopilot_attitude.toml``. A non-finite state leaves the motors as they were.
@@ -127,8 +125,14 @@ class OnboardController:
         return self.measured
 
     def capture_hold(self) -> None:
-        """Hold the current position and yaw (PX4 AUTO.LOITER: hold where the switch happened)."""
+        """Hold the current position and yaw (PX4 AUTO.LOITER: hold where the switch happened); the hold's
+        attitude loop starts from the current attitude (it did not run while the autopilot's flew)."""
         self.hold_xi[:] = self.xi
+        self.cmd_filter[:, 0] = self.eta
+        self.cmd_filter[:, 1] = 0.0
+        self.ude_eta_rate0[:] = self.eta_dot
+        self.ude_eta_int[:] = 0.0
+        self.f_hat_eta[:] = 0.0
 
     def reset(self) -> None:
         """At arming: the attitude loop from the current attitude, the position UDE from zero."""
@@ -172,9 +176,9 @@ class OnboardController:
             self.u_xi, self.euler_rad, self.mass, self.g, self.thrust_min_n, self.thrust_max_n, self.max_tilt,
             self.conv,
         )  # fmt: skip
-        if self.att is not None:
-            return self._autopilot_attitude(float(self.conv[1]), float(self.conv[2]), float(self.hold_xi[0]),
-                                            float(self.conv[0]), delayed=False)  # fmt: skip
+        # the hold's attitude is the project's own loop (as PX4's hold is its own position controller, not
+        # modelled): the paper's Table 3 gains above keep 7 deg of phase margin in z on PX4's slower attitude
+        # loop, and a hold flown through it let the pair drift apart now and then (tests/test_offboard_failsafe)
         return self._attitude(float(self.u_xi[0]))
 
     def _autopilot_attitude(self, phi_d: float, theta_d: float, psi_d: float, thrust_n: float, delayed: bool) -> bool:
