@@ -20,6 +20,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from ground import kinematics as kin
+from ground.geodesy import geodetic_from_ned
 from ground.kinematics import quat_from_euler
 from mavlink_bridge.tlog import TlogWriter
 
@@ -28,6 +29,10 @@ log = logging.getLogger(__name__)
 HIL_FLAG_LOCKSTEP = 1
 MODE_ARMED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 FIELDS_ACCEL_GYRO = 0b111111  # HIL_SENSOR fields_updated: xyz accel, xyz gyro
+FIELDS_MAG = 0b111 << 6  # xyz magnetometer
+FIELDS_BARO = (1 << 9) | (1 << 11) | (1 << 12)  # abs_pressure, pressure_alt, temperature (PX4's SensorSource::BARO)
+GPS_COG_UNKNOWN = 65535
+GPS_MIN_SPEED_FOR_COG_M_S = 0.1  # below this the course over ground is reported unknown
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0  # PX4's default SITL home
 EARTH_RADIUS_M = 6378137.0
 UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # MAVLink: NaN in the first element = unknown
@@ -161,6 +166,56 @@ def hil_sensor(time_us: int, accel_b: np.ndarray, gyro_b: np.ndarray) -> mavlink
     )
 
 
+def hil_sensor_full(
+    time_us: int,
+    accel_b: np.ndarray,
+    gyro_b: np.ndarray,
+    mag_b_gauss: np.ndarray | None,
+    baro: tuple[float, float, float] | None,
+) -> mavlink.MAVLink_hil_sensor_message:
+    """PX4's simulator HIL_SENSOR (sensor id 0, the one PX4's lockstep follows): IMU every step, the
+    magnetometer (gauss) and the barometer (abs pressure hPa, pressure altitude m, temperature degC) when
+    they have a new sample; ``fields_updated`` says which (PX4 takes only the fields whose bits are set)."""
+    fields = FIELDS_ACCEL_GYRO
+    mx = my = mz = 0.0
+    p_hpa = alt = temp = 0.0
+    if mag_b_gauss is not None:
+        fields |= FIELDS_MAG
+        mx, my, mz = (float(v) for v in mag_b_gauss)
+    if baro is not None:
+        fields |= FIELDS_BARO
+        p_hpa, alt, temp = baro
+    return mavlink.MAVLink_hil_sensor_message(
+        time_us, *map(float, accel_b), *map(float, gyro_b), mx, my, mz, p_hpa, 0.0, alt, temp, fields, 0
+    )
+
+
+def hil_gps(
+    time_us: int,
+    lat_deg: float,
+    lon_deg: float,
+    alt_m: float,
+    vel_ned_m_s: np.ndarray,
+    eph_m: float,
+    epv_m: float,
+    fix_type: int,
+    satellites: int,
+) -> mavlink.MAVLink_hil_gps_message:
+    """HIL_GPS as PX4's simulator reads it: lat/lon 1e7 deg, alt mm AMSL, eph/epv cm, velocities cm/s, course
+    over ground cdeg (unknown when hardly moving), no yaw (0)."""
+    vn, ve, vd = (float(v) for v in vel_ned_m_s)
+    speed = math.hypot(vn, ve)
+    cog = GPS_COG_UNKNOWN
+    if speed >= GPS_MIN_SPEED_FOR_COG_M_S:
+        cog = int(round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100.0)) % 36000
+    cm = [int(max(-32767, min(32767, round(v * 100.0)))) for v in (vn, ve, vd)]
+    return mavlink.MAVLink_hil_gps_message(
+        time_us, fix_type, int(round(lat_deg * 1e7)), int(round(lon_deg * 1e7)), int(round(alt_m * 1000.0)),
+        int(min(65535, round(eph_m * 100.0))), int(min(65535, round(epv_m * 100.0))),
+        int(min(65535, round(speed * 100.0))), *cm, cog, satellites, 0, 0,
+    )  # fmt: skip
+
+
 def odometry(
     time_us: int, pos_ned: np.ndarray, euler: np.ndarray, vel_b: np.ndarray, omega_b: np.ndarray
 ) -> mavlink.MAVLink_odometry_message:
@@ -182,12 +237,23 @@ def odometry(
 
 
 def hil_state_quaternion(
-    time_us: int, pos_ned: np.ndarray, euler: np.ndarray, omega_b: np.ndarray, vel_ned: np.ndarray, acc_b: np.ndarray
+    time_us: int,
+    pos_ned: np.ndarray,
+    euler: np.ndarray,
+    omega_b: np.ndarray,
+    vel_ned: np.ndarray,
+    acc_b: np.ndarray,
+    home: tuple[float, float, float] | None = None,
 ) -> mavlink.MAVLink_hil_state_quaternion_message:
-    """Ground truth, with NED position mapped to latitude/longitude around PX4's default home."""
-    lat = HOME_LAT_DEG + math.degrees(pos_ned[0] / EARTH_RADIUS_M)
-    lon = HOME_LON_DEG + math.degrees(pos_ned[1] / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
-    alt_mm = int(round((HOME_ALT_M - pos_ned[2]) * 1000.0))
+    """Ground truth, with NED position mapped to latitude/longitude around PX4's default home (spherical
+    approximation), or exactly (WGS-84) around ``home`` = (lat deg, lon deg, alt m AMSL)."""
+    if home is None:
+        lat = HOME_LAT_DEG + math.degrees(pos_ned[0] / EARTH_RADIUS_M)
+        lon = HOME_LON_DEG + math.degrees(pos_ned[1] / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+        alt_m = HOME_ALT_M - float(pos_ned[2])
+    else:
+        lat, lon, alt_m = geodetic_from_ned(float(pos_ned[0]), float(pos_ned[1]), float(pos_ned[2]), *home)
+    alt_mm = int(round(alt_m * 1000.0))
     cm = [int(max(-32767, min(32767, round(v * 100.0)))) for v in vel_ned]
     mg = [int(max(-32767, min(32767, round(a / 9.80665 * 1000.0)))) for a in acc_b]
     speed_cm = int(min(65535, round(math.hypot(*vel_ned) * 100.0)))

@@ -207,7 +207,7 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
     g = prm[P_G]
     kdrag = prm[P_KDRAG]
     released = prm[P_RELEASED] > 0.5
-    fixed = prm[P_FIX_QUADS] > 0.5
+    fix_bits = int(prm[P_FIX_QUADS] + 0.5)  # bit i: vehicle i held still (a launch stand)
     R = np.empty((2, 3, 3))
     Fapp = np.zeros((2, 3))  # applied inertial force without the cable [N]
     drag = np.zeros((2, 3))
@@ -238,7 +238,7 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
     if released:
         for i in range(2):
             for k in range(3):
-                acc[i, k] = 0.0 if fixed else Fapp[i, k] / mq
+                acc[i, k] = 0.0 if (fix_bits >> i) & 1 else Fapp[i, k] / mq
         dy[PAYLOAD : PAYLOAD + 4] = 0.0
     else:
         speed_p = math.sqrt(pk[3] ** 2 + pk[4] ** 2 + pk[5] ** 2)
@@ -249,16 +249,17 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
         for k in range(3):  # g_i = JP_i^T n_c: cable force direction on vehicle i per newton of T_p
             g1[k] = pk[15 + k] * pk[6] + pk[18 + k] * pk[7] + pk[21 + k] * pk[8]
             g2[k] = pk[24 + k] * pk[6] + pk[27 + k] * pk[7] + pk[30 + k] * pk[8]
-        ratio = 0.0 if fixed else mp / mq
+        r0 = 0.0 if fix_bits & 1 else mp / mq  # a held vehicle does not move with the cable's pull
+        r1 = 0.0 if fix_bits & 2 else mp / mq
         for k in range(3):
             # b = G + F_Dp - m_p h - (m_p/m_q) sum_i JP_i F_i ; w = n_c + (m_p/m_q) sum_i JP_i g_i
             jf = 0.0
             jg = 0.0
             for m in range(3):
-                jf += pk[15 + 3 * k + m] * Fapp[0, m] + pk[24 + 3 * k + m] * Fapp[1, m]
-                jg += pk[15 + 3 * k + m] * g1[m] + pk[24 + 3 * k + m] * g2[m]
-            b[k] = -0.5 * prm[P_KDRAG_P] * speed_p * pk[3 + k] - mp * pk[33 + k] - ratio * jf
-            w[k] = pk[6 + k] + ratio * jg
+                jf += r0 * pk[15 + 3 * k + m] * Fapp[0, m] + r1 * pk[24 + 3 * k + m] * Fapp[1, m]
+                jg += r0 * pk[15 + 3 * k + m] * g1[m] + r1 * pk[24 + 3 * k + m] * g2[m]
+            b[k] = -0.5 * prm[P_KDRAG_P] * speed_p * pk[3 + k] - mp * pk[33 + k] - jf
+            w[k] = pk[6 + k] + jg
         b[2] += mp * g
         ncb = pk[6] * b[0] + pk[7] * b[1] + pk[8] * b[2]
         ncw = pk[6] * w[0] + pk[7] * w[1] + pk[8] * w[2]
@@ -279,7 +280,7 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
             cable[0, k] = -Tp * g1[k]
             cable[1, k] = -Tp * g2[k]
             for i in range(2):
-                acc[i, k] = 0.0 if fixed else (Fapp[i, k] + cable[i, k]) / mq
+                acc[i, k] = 0.0 if (fix_bits >> i) & 1 else (Fapp[i, k] + cable[i, k]) / mq
 
     Jx, Jy, Jz, Jr = prm[P_JX], prm[P_JY], prm[P_JZ], prm[P_JR]
     arm = prm[P_ARM]
@@ -291,6 +292,7 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
         p, q, rr = y[o + OMEGA_B], y[o + OMEGA_B + 1], y[o + OMEGA_B + 2]
         phi, theta = y[o + EUL], y[o + EUL + 1]
         Ri = R[i]
+        fixed = (fix_bits >> i) & 1 == 1
         # position kinematics and (1) written as V^B' = R^T a - omega x V^B
         for k in range(3):
             dy[o + POS + k] = 0.0 if fixed else V_ned[i, k]

@@ -21,6 +21,9 @@ FAULT_REASONS = {
 }
 
 
+FIX_BOTH = 3  # dynamics.P_FIX_QUADS is a bit mask: bit i holds vehicle i still
+
+
 class PlantFault(RuntimeError):
     """The physics left the model's domain; the run cannot continue meaningfully."""
 
@@ -49,7 +52,7 @@ def param_vector(vp: VehicleParams, fix_quads: bool = False) -> np.ndarray:
     prm[dyn.P_WMAX] = r.max_speed_rad_s
     prm[dyn.P_TAU_M] = r.time_constant_s
     prm[dyn.P_IDEAL] = 1.0 if r.ideal else 0.0
-    prm[dyn.P_FIX_QUADS] = 1.0 if fix_quads else 0.0
+    prm[dyn.P_FIX_QUADS] = float(FIX_BOTH) if fix_quads else 0.0
     return prm
 
 
@@ -100,6 +103,32 @@ class Plant:
         """Open the release hook: the payload drops and the cables go limp."""
         self.prm[dyn.P_RELEASED] = 1.0
         self._refresh()
+
+    def held(self, i: int) -> bool:
+        """Whether vehicle i is held still (on a launch stand; the payload still swings below)."""
+        return (int(self.prm[dyn.P_FIX_QUADS] + 0.5) >> i) & 1 == 1
+
+    @property
+    def on_stand(self) -> bool:
+        """Whether any vehicle is still held."""
+        return int(self.prm[dyn.P_FIX_QUADS] + 0.5) != 0
+
+    def enter_stand(self) -> None:
+        """Hold both vehicles still where they are (their velocities must be zero, as at the start)."""
+        self.prm[dyn.P_FIX_QUADS] = float(FIX_BOTH)
+        self._refresh()
+
+    def leave_stand(self, i: int) -> None:
+        """Let vehicle i fly: from the next step on it moves under its forces."""
+        bits = int(self.prm[dyn.P_FIX_QUADS] + 0.5) & ~(1 << i)
+        self.prm[dyn.P_FIX_QUADS] = float(bits)
+        self._refresh()
+
+    def rotor_thrust_n(self, i: int) -> float:
+        """Vehicle i's total rotor thrust now [N] (k_f w^2 summed over its rotors)."""
+        o = dyn.QUAD_STRIDE * i + dyn.ROTOR
+        w = self.y[o : o + 4]
+        return float(self.vehicle.rotor.thrust_coeff * np.dot(w, w))
 
     @property
     def released(self) -> bool:

@@ -105,8 +105,9 @@ class PlantServer:
         conn, addr = link.listener.accept()
         conn.setblocking(True)
         stream = MavlinkStream(conn, self.sitl.plant_system_id, 0, None, self._clock_us)
-        if link.stream is None:
-            link.stream = stream
+        if link.stream is None or (link.stream.closed and not link.connected):
+            link.stream = stream  # the first connection that says hello is the flight stack's
+            link.lost = False
         else:
             link.others.append(stream)
         self.sel.register(conn, selectors.EVENT_READ, (link, stream))

@@ -14,10 +14,10 @@ import pytest
 from ground.config_file import ConfigError
 from ground.geodesy import geodetic_from_ned
 from ground.mocap_config import Imperfections, LabOrigin, load_mocap
+from mavlink_bridge.vision_odometry import DIAGONAL, odometry_fields
 from ycable.cli import main
 from ycable.mocap.imperfections import MocapChannel
 from ycable.mocap.lab_frame import BadTruth, LabSample, Truth, lab_sample, untruncate
-from ycable.mocap.odometry import DIAGONAL, odometry_fields
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402  (MAVLink 2: ODOMETRY)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 from typing import Any
 
@@ -20,8 +21,10 @@ from ycable.cli.common import (
 )
 from ycable.cli.sim import report_run
 from ycable.launcher.children import SitlError
+from ycable.launcher.px4_process import PX4_DIR_ENV, px4_binary
 from ycable.launcher.sitl import run_sitl
 from ycable.launcher.sitl_offboard import run_sitl_offboard
+from ycable.launcher.sitl_px4 import run_sitl_px4
 from ycable.outputs import run_folder as output
 from ycable.outputs.result import RunResult
 from ycable.outputs.tlog_result import find_tlogs, result_from_tlogs
@@ -73,6 +76,8 @@ def cmd_sitl(args: argparse.Namespace) -> int:
             raise ValueError("--autopilot needs --offboard")
         if args.offboard and (args.realtime or args.no_ude or args.epsilon is not None):
             raise ValueError("--offboard is real time with the configured gains: no --realtime, --no-ude, --epsilon")
+    if args.px4 is not None or args.px4_only:
+        return _sitl_px4(args, setup)
     if args.offboard:
         return _sitl_offboard(args, setup)
     out_dir = prepare_out_dir(args.out, run_label(setup.scenario, args.epsilon, not args.no_ude) + "-sitl")
@@ -122,6 +127,39 @@ def _sitl_offboard(args: argparse.Namespace, setup: Setup) -> int:
     return _report_sitl(result, out_dir, args, setup)
 
 
+def _sitl_px4(args: argparse.Namespace, setup: Setup) -> int:
+    with user_input():
+        root = args.px4 or os.environ.get(PX4_DIR_ENV, "")
+        if not root:
+            raise ValueError(f"--px4 needs a PX4 checkout (or set {PX4_DIR_ENV}): PX4-Autopilot v1.16 built with "
+                             "`make px4_sitl_default`")  # fmt: skip
+        try:
+            px4_binary(Path(root))  # a missing build is a usage error, before anything starts
+        except FileNotFoundError as exc:
+            raise ValueError(str(exc)) from None
+        if args.realtime or args.no_ude or args.epsilon is not None or args.offboard or args.autopilot != "px4":
+            raise ValueError("--px4 flies ycable offboard on real PX4 with the configured gains: no --realtime, "
+                             "--no-ude, --epsilon, --offboard or --autopilot")  # fmt: skip
+    label = f"{setup.scenario.name}-px4" + ("-only" if args.px4_only else "")
+    out_dir = prepare_out_dir(args.out, label)
+    what = "PX4's own position control" if args.px4_only else "2 x ycable offboard"
+    eprint(
+        f"sitl {setup.scenario.name} --px4: plant as PX4's simulator + 2 x PX4 {root} + {what}, run folder {out_dir}"
+    )
+    try:
+        result = run_sitl_px4(args.scenario, out_dir, Path(root), px4_only=args.px4_only, duration_s=args.duration,
+                              config_dir=Path(args.config_dir) if args.config_dir else None,
+                              first_instance=args.px4_instance, speed=args.speed or 1.0,
+                              frame=args.px4_frame)  # fmt: skip
+    except SitlError as exc:
+        eprint(f"error: {exc}")
+        return EXIT_RUNTIME_ERROR
+    report_run(result, out_dir, args, setup)
+    if not args.json:
+        print("  ULogs: " + ", ".join(result.summary.get("ulogs", [])) + "  (pyulog: ulog_info, ulog2csv)")
+    return EXIT_OK
+
+
 def register_sitl(sub: Any) -> None:
     p = sub.add_parser("sitl", help="run a scenario as SITL: plant and two flight-stack processes (lockstep)")
     add_run_options(p)
@@ -142,4 +180,18 @@ def register_sitl(sub: Any) -> None:
         "--free-ports", action="store_true",
         help="move the run to free ports instead of configs/sitl.toml's (4560+N, 7447+N, 14540)",
     )  # fmt: skip
+    p.add_argument("--px4", nargs="?", const="", default=None, metavar="PX4_DIR",
+                   help="real PX4 v1.16 SITL inside the plant: two PX4 instances (none_iris, our airframe) fly it "
+                   f"with `ycable offboard` on top; PX4_DIR is a PX4-Autopilot checkout built with `make "
+                   f"px4_sitl_default` (default: ${PX4_DIR_ENV})")  # fmt: skip
+    p.add_argument("--px4-only", action="store_true",
+                   help="with --px4: no cooperative controller; each PX4 flies its reference as position "
+                   "setpoints with its own position control (the baseline)")  # fmt: skip
+    p.add_argument("--px4-frame", choices=("mocap", "gps"), default="mocap",
+                   help="with --px4: the plant is also the lab's motion capture and both EKFs fuse it "
+                   "(configs/mocap.toml; one shared frame), or the vehicles navigate on their simulated "
+                   "GPS")  # fmt: skip
+    p.add_argument("--px4-instance", type=int, default=None, metavar="K",
+                   help="with --px4: PX4 instances K and K+1 (system ids K+1, K+2; default: the first free pair "
+                   "from 0)")  # fmt: skip
     p.set_defaults(func=cmd_sitl)

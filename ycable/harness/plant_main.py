@@ -8,11 +8,14 @@ import sys
 from pathlib import Path
 
 from ground.config_file import ConfigError
+from ground.mocap_config import load_mocap
 from ground.offboard_config import load_offboard
+from ground.px4_sim_config import load_px4_sim
 from ground.runconfig import PORTS_HELP, RunConfigs, load_run_configs, parse_ports
 from ground.sim_estimate_config import load_sim_estimate
 from ground.sitl_config import SitlConfig
 from sim_plant.arducopter_vehicle import GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST
+from sim_plant.px4_server import Px4PlantServer
 from sim_plant.server import LockstepError, PlantServer
 from sim_plant.vehicle_mode import ArduPilotParams, VehicleModeServer
 from ycable.process import install_stop_handlers
@@ -32,6 +35,19 @@ def build_parser(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
         action="store_true",
         help="each quadrotor is a PX4-like vehicle on its MAVLink offboard port (udp 14580+N -> 14540+N); "
         "runs paced to the wall clock (times --speed) until stopped or --duration",
+    )
+    ap.add_argument(
+        "--px4-sim",
+        action="store_true",
+        help="be PX4 SITL's simulator: two PX4 instances (PX4_SIM_MODEL=none_iris) connect on the HIL ports "
+        "(tcp 4560+N) and fly the plant in lockstep (configs/px4_sim.toml); runs until stopped or --duration",
+    )
+    ap.add_argument(
+        "--px4-frame",
+        choices=("mocap", "gps"),
+        default="mocap",
+        help="with --px4-sim: also be the lab's motion capture (external-vision ODOMETRY in the plant frame, "
+        "configs/mocap.toml), or GPS only",
     )
     ap.add_argument(
         "--exact-estimate",
@@ -74,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     if args.vehicle_mode:
         return _run_vehicle_mode(args, cfg, sitl)
+    if args.px4_sim:
+        return _run_px4_sim(args, cfg, sitl)
     server = PlantServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, args.realtime, args.speed)
     try:
         stats = server.run()
@@ -82,6 +100,29 @@ def run(args: argparse.Namespace) -> int:
         return 3
     except KeyboardInterrupt:
         return 130
+    finally:
+        server.close()
+    return 4 if stats["plant_fault"] else 0
+
+
+def _run_px4_sim(args: argparse.Namespace, cfg: RunConfigs, sitl: SitlConfig) -> int:
+    try:
+        px4 = load_px4_sim((args.config_dir / "px4_sim.toml") if args.config_dir else None)
+        mocap = None
+        if args.px4_frame == "mocap":
+            mocap = load_mocap((args.config_dir / "mocap.toml") if args.config_dir else None)
+        server = Px4PlantServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, px4, args.duration, args.speed,
+                                mocap)  # fmt: skip
+    except (ConfigError, OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        stats = server.run()
+    except LockstepError as exc:
+        logging.getLogger("sim_plant").error("%s", exc)
+        return 3
+    except KeyboardInterrupt:
+        return 0  # Ctrl-C / SIGTERM is how a PX4 run ends; rows and stats are written
     finally:
         server.close()
     return 4 if stats["plant_fault"] else 0

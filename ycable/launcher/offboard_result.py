@@ -33,7 +33,9 @@ def _mission_window(lead: np.ndarray) -> tuple[float, float]:
     return float(lead[first, 0] - lead[first, 2]), float(lead[last, 0])
 
 
-def offboard_result(out: Path, cfgs: RunConfigs, wall_s: float) -> RunResult:
+def offboard_result(out: Path, cfgs: RunConfigs, wall_s: float, harness: str = "sitl-offboard") -> RunResult:
+    """The RunResult of an offboard run; ``harness`` "sitl-px4" for real PX4 inside the plant (whose plant
+    stats describe PX4 links instead of simulated vehicles)."""
     plant_rows = np.load(out / "plant_rows.npy")
     ctl = [load_rows(out, i) for i in (1, 2)]
     pstats = json.loads((out / "plant_stats.json").read_text())
@@ -56,7 +58,7 @@ def offboard_result(out: Path, cfgs: RunConfigs, wall_s: float) -> RunResult:
         True,
         wall_s,
         {
-            "harness": "sitl-offboard",
+            "harness": harness,
             "plant_fault": pstats["plant_fault"],
             "handed_back_because": [v["handed_back_because"] for v in vstats],
             "setpoints": [v["setpoints"] for v in vstats],
@@ -65,13 +67,17 @@ def offboard_result(out: Path, cfgs: RunConfigs, wall_s: float) -> RunResult:
             "thrust_limited": [v["thrust_limited"] for v in vstats],
             "telemetry": [v["telemetry"] for v in vstats],
             "vehicles": [
-                {k: p[k] for k in ("mode", "armed", "accepted_setpoints", "offboard_losses")}
+                {
+                    k: p[k]
+                    for k in ("mode", "armed", "accepted_setpoints", "offboard_losses", "answers", "stale_answers")
+                    if k in p
+                }
                 for p in pstats["vehicles"]
             ],  # fmt: skip
             "tlogs": sorted(p.name for p in out.glob("*.tlog")),
             # a host that stalls the processes (they run on the wall clock) shows here, in wall seconds
             "max_loop_late_wall_s": {
-                "plant": pstats["max_behind_wall_s"],
+                "plant": pstats.get("max_behind_wall_s"),
                 "controllers": [v["max_tick_late_wall_s"] for v in vstats],
             },
         },

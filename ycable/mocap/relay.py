@@ -31,9 +31,9 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from ground.mocap_config import MocapConfig
+from mavlink_bridge.vision_odometry import odometry_fields
 from ycable.mocap.imperfections import MocapChannel, Timed
 from ycable.mocap.lab_frame import BadTruth, Truth, lab_sample
-from ycable.mocap.odometry import odometry_fields
 
 log = logging.getLogger("ycable.mocap")
 

@@ -12,6 +12,9 @@ UpdateExtVisionSample):
 * covariances: the diagonals PX4 reads are pose [0] [6] [11] (x y z), [15] [18] [20] (roll pitch yaw)
   and velocity [0] [6] [11]; EKF2 lower-bounds them by EKF2_EVP/EVA/EVV_NOISE (EKF2_EV_NOISE_MD 0).
   A first element NaN means "unknown" (MAVLink); used for the velocity when none is sent.
+Used by ``ycable mocap-relay`` (real PX4 SIH) and by the plant as PX4's simulator (which sends it on the
+simulator link; simulator_mavlink publishes it the same way).
+
 * ``time_usec``: the sender's clock (here the relay host's CLOCK_MONOTONIC at the truth's arrival).
   PX4 maps it through the link's TIMESYNC only once that has converged; PX4 runs no TIMESYNC on the
   SIH link (a "custom" mode link streams nothing of its own), so there it stamps the sample on
@@ -22,10 +25,18 @@ UpdateExtVisionSample):
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Protocol
 
 from ground.mocap_config import MocapConfig
-from ycable.mocap.lab_frame import LabSample
+
+
+class LabSample(Protocol):
+    """One pose and twist in the lab frame (``ycable.mocap.lab_frame.LabSample``, or the plant's truth)."""
+
+    pos_ned_m: tuple[float, float, float]
+    q_wxyz: tuple[float, float, float, float]
+    vel_ned_m_s: tuple[float, float, float]
+    rates_rad_s: tuple[float, float, float]
 
 MAV_FRAME_LOCAL_NED = 1
 MAV_ESTIMATOR_TYPE_VISION = 2  # MAVLink: 0 unknown, 1 naive (PX4 then ignores the covariances), 2 vision
