@@ -24,7 +24,9 @@ rotor thrust exceeds its weight plus the cable's pull down on it; then it flies 
 never pulls, as the ground would). On the stand the IMU feels gravity only.
 
 With a motion-capture frame (``mocap``: configs/mocap.toml) the plant is also the lab's motion capture:
-every 1 / ``truth_rate_hz`` it sends each PX4 its true pose and velocity in the plant's NED frame as
+and sends no HIL_GPS (indoors there is no fix: a GPS home altitude AMSL before the vision origin would
+put PX4's home and its take-off altitude hundreds of metres off); every 1 / ``truth_rate_hz`` it sends
+each PX4 its true pose and velocity in the plant's NED frame as
 external-vision ODOMETRY (:mod:`mavlink_bridge.vision_odometry`; simulator_mavlink publishes it as
 ``vehicle_visual_odometry``, which EKF2 fuses with mocap.toml's [px4] parameters), with the configured
 position noise (``[imperfections] position_sigma_m``; its latency and rate limit are the relay's, not modelled here).
@@ -194,7 +196,7 @@ class Px4PlantServer(PlantServer):
                 b = s.baro(float(pos[2]))
                 baro = (b.abs_pressure_hpa, b.pressure_alt_m, b.temperature_c)
             msgs = [hil.hil_sensor_full(t_us, accel, gyro, mag, baro)]
-            if k % s.gps_every == 0:
+            if self.mocap is None and k % s.gps_every == 0:  # indoors, under the motion capture: no GPS fix
                 g = s.gps(pos, vel_ned)
                 c = self.px4
                 msgs.append(hil.hil_gps(int(c.utc_start_s * 1e6) + t_us, g.lat_deg, g.lon_deg, g.alt_m,

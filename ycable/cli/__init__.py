@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 from ycable.cli.common import EXIT_INTERRUPTED, EXIT_RUNTIME_ERROR, EXIT_USAGE, Register, UsageError, eprint
 from ycable.cli.mocap import register_mocap_relay
-from ycable.cli.processes import register_flightstack, register_offboard, register_plant
+from ycable.cli.processes import register_flightstack, register_offboard, register_plant, register_px4_position
 from ycable.cli.runs import register_plot, register_sitl
 from ycable.cli.sim import register_sim
 from ycable.cli.sweep import register_sweep
@@ -25,6 +25,7 @@ SUBCOMMANDS: list[Register] = [
     register_plant,
     register_flightstack,
     register_offboard,
+    register_px4_position,
     register_inspect,
     register_mocap_relay,
 ]

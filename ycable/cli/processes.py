@@ -1,4 +1,5 @@
-"""The subcommands that are processes of a run: ``ycable plant``, ``ycable flightstack``, ``ycable offboard``."""
+"""The subcommands that are processes of a run: ``ycable plant``, ``ycable flightstack``, ``ycable offboard``,
+``ycable px4-position``."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from typing import Any
 import ycable.harness.flightstack_main as fs_main
 import ycable.harness.plant_main as plant_main
 import ycable.offboard.main as ob_main
+import ycable.offboard.position_baseline as position_baseline
 
 
 def register_plant(sub: Any) -> None:
@@ -19,6 +21,13 @@ def register_flightstack(sub: Any) -> None:
     p = sub.add_parser("flightstack", help="one SITL flight-stack process (started by ycable sitl)")
     fs_main.build_parser(p)
     p.set_defaults(func=fs_main.run)
+
+
+def register_px4_position(sub: Any) -> None:
+    p = sub.add_parser("px4-position", help="the baseline: two PX4 vehicles fly their references with PX4's own "
+                       "position control (OFFBOARD position setpoints), no cooperative controller")  # fmt: skip
+    position_baseline.build_parser(p)
+    p.set_defaults(func=position_baseline.run)
 
 
 def register_offboard(sub: Any) -> None:

@@ -203,6 +203,8 @@ def run_sitl_px4(
                    for i in (0, 1)]  # fmt: skip
         t0 = time.monotonic()
         try:
+            if origin_tick is not None:
+                _set_origins(run, handles, origin_tick)
             for h in handles:
                 _ready_or_fail(run, h, t0, origin_tick)
             for i, h in enumerate(handles):
@@ -214,21 +216,25 @@ def run_sitl_px4(
             for c in conns:
                 c.close()  # the controllers bind 14540 + instance
         ocfg = offboard_config_for(out_dir, frame, cdir / "offboard.toml")
-        for i in (0, 1):
-            if px4_only:
-                argv = ycable_argv("px4-position", "--instance", str(i), "--scenario", scenario,
-                                   "--vehicle", f"udpin:127.0.0.1:{OFFBOARD_PORT_BASE + k + i}",
-                                   "--sysid", str(k + i + 1), *common)  # fmt: skip
-            else:
-                argv = ycable_argv("offboard", "--instance", str(i), "--scenario", scenario,
-                                   "--vehicle", f"udpin:127.0.0.1:{OFFBOARD_PORT_BASE + k + i}",
+        urls = [f"udpin:127.0.0.1:{OFFBOARD_PORT_BASE + k + i}" for i in (0, 1)]
+        extra = ["--duration", repr(duration_s)] if duration_s is not None else []
+        if config_dir is not None:
+            extra += ["--config-dir", str(config_dir)]
+        if px4_only:  # one ground-station script for both: PX4's own position control
+            argv = ycable_argv("px4-position", "--scenario", scenario, "--out", str(out_dir),
+                               "--vehicle", urls[0], "--vehicle", urls[1], "--sysid", str(k + 1),
+                               "--sysid", str(k + 2), *extra)  # fmt: skip
+            run.children.append(spawn("offboard1", argv, out_dir))
+        else:
+            for i in (0, 1):
+                argv = ycable_argv("offboard", "--instance", str(i), "--scenario", scenario, "--vehicle", urls[i],
                                    "--sysid", str(k + i + 1), "--takeoff", "--offboard-config", str(ocfg),
                                    *common)  # fmt: skip
-            if duration_s is not None:
-                argv += ["--duration", repr(duration_s)]
-            if i == 0:
-                argv.append("--exit-at-end")
-            run.children.append(spawn(f"offboard{i + 1}", argv, out_dir))
+                if duration_s is not None:
+                    argv += ["--duration", repr(duration_s)]
+                if i == 0:
+                    argv.append("--exit-at-end")
+                run.children.append(spawn(f"offboard{i + 1}", argv, out_dir))
         if on_started is not None:
             on_started(run)
         _watch(run, (mission_s + START_MARGIN_S) / speed + STOP_GRACE_S)
@@ -279,6 +285,21 @@ class OriginSetter:
         if h.sysid not in self.done and now >= self.next_s.get(h.sysid, 0.0):
             h.mav.mav.set_gps_global_origin_send(h.sysid, self.lat_e7, self.lon_e7, 0, 0)
             self.next_s[h.sysid] = now + 1.0
+
+
+def _set_origins(run: Px4Run, handles: list[Px4Instance], tick: OriginSetter, timeout_s: float = 60.0) -> None:
+    """Both EKFs' global origin set (and echoed) before either sets its home: a home set first keeps its own
+    altitude, and the take-off altitude (AMSL) computed from it would be off by the difference."""
+    deadline = time.monotonic() + timeout_s
+    while len(tick.done) < len(handles):
+        if time.monotonic() > deadline:
+            missing = [h.sysid for h in handles if h.sysid not in tick.done]
+            raise SitlError(f"PX4 system(s) {missing} did not take the global origin in {timeout_s:.0f} s")
+        for i, (proc, _inst, log) in enumerate(run.px4):
+            if proc.poll() is not None:
+                raise SitlError(f"px4_{i + 1} exited at start (code {proc.returncode}):\n{_px4_tail(log)}")
+        for h in handles:
+            tick(h, h.mav.recv_match(type=["GPS_GLOBAL_ORIGIN"], blocking=True, timeout=0.05))
 
 
 def _ready_or_fail(run: Px4Run, h: Px4Instance, t0: float, tick: OriginSetter | None) -> None:
