@@ -33,7 +33,9 @@ def _mission_window(lead: np.ndarray) -> tuple[float, float]:
     return float(lead[first, 0] - lead[first, 2]), float(lead[last, 0])
 
 
-def offboard_result(out: Path, cfgs: RunConfigs, wall_s: float, harness: str = "sitl-offboard") -> RunResult:
+def offboard_result(
+    out: Path, cfgs: RunConfigs, wall_s: float, harness: str = "sitl-offboard", ude: bool = True
+) -> RunResult:
     """The RunResult of an offboard run; ``harness`` "sitl-px4" for real PX4 inside the plant (whose plant
     stats describe PX4 links instead of simulated vehicles)."""
     plant_rows = np.load(out / "plant_rows.npy")
@@ -55,7 +57,7 @@ def offboard_result(out: Path, cfgs: RunConfigs, wall_s: float, harness: str = "
         cfgs,
         pstats,
         vstats,
-        True,
+        ude,
         wall_s,
         {
             "harness": harness,

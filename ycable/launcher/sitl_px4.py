@@ -244,7 +244,9 @@ def run_sitl_px4(
     _stop(run)
     meta["wall_s"] = time.perf_counter() - wall0
     (out_dir / "px4_run.json").write_text(json.dumps(meta, indent=2, default=str))
-    result = offboard_result(out_dir, cfgs, float(meta["wall_s"]), harness="sitl-px4")
+    result = offboard_result(
+        out_dir, cfgs, float(meta["wall_s"]), harness="sitl-px4-only" if px4_only else "sitl-px4", ude=not px4_only
+    )
     result.summary["px4"] = {k: meta[k] for k in ("instances", "sysids", "px4_only", "frame", "ready_wall_s")}
     result.summary["ulogs"] = sorted(p.name for p in out_dir.glob("*.ulg"))
     return result
