@@ -27,7 +27,7 @@ class Px4SimConfig:
     utc_start_s: float = 1797724800.0
     accel: ImuNoise = ImuNoise(0.004, 0.006, 300.0, 0.196)
     gyro: ImuNoise = ImuNoise(0.0003394, 3.8785e-05, 1000.0, 0.0087)
-    mag_rate_hz: float = 100.0
+    mag_rate_hz: float = 125.0
     mag_noise_density: float = 0.0004
     mag_decimal_year: float = 2026.97
     baro_rate_hz: float = 50.0
@@ -45,6 +45,7 @@ class Px4SimConfig:
     gps_eph_m: float = 0.4
     gps_epv_m: float = 0.6
     truth_rate_hz: float = 250.0
+    mocap_rate_hz: float = 125.0
     gripper_channel: int = 4
     source_file: str = field(default="", compare=False)
 
@@ -68,7 +69,9 @@ def _imu(t: Table, prefix: str) -> ImuNoise:
 def load_px4_sim(path: str | Path | None = None) -> Px4SimConfig:
     path = Path(path) if path else CONFIG_DIR / "px4_sim.toml"
     root = Table(read_toml(path), path)
-    imu, mag, baro, gps, truth, grip = (root.table(n) for n in ("imu", "mag", "baro", "gps", "truth", "gripper"))
+    imu, mag, baro, gps, truth, mocap, grip = (
+        root.table(n) for n in ("imu", "mag", "baro", "gps", "truth", "mocap", "gripper")
+    )
     lat, lon, alt = root.vector("home", 3)
     if not (-89.0 < lat < 89.0 and -180.0 <= lon <= 180.0 and -400.0 <= alt <= 9000.0):
         raise root.error("home", f"must be [lat deg (-89, 89), lon deg [-180, 180], alt m [-400, 9000]], got "
@@ -97,9 +100,10 @@ def load_px4_sim(path: str | Path | None = None) -> Px4SimConfig:
         gps_eph_m=gps.number("eph_m", gt=0, le=600),
         gps_epv_m=gps.number("epv_m", gt=0, le=600),
         truth_rate_hz=truth.number("rate_hz", gt=0, le=1000),
+        mocap_rate_hz=mocap.number("rate_hz", gt=0, le=1000),
         gripper_channel=grip.integer("channel", 0, 15),
         source_file=str(path),
     )
-    for t in (root, imu, mag, baro, gps, truth, grip):
+    for t in (root, imu, mag, baro, gps, truth, mocap, grip):
         t.done()
     return cfg

@@ -56,6 +56,15 @@ def wmm_field_ned_gauss(lat_deg: float, lon_deg: float, alt_m: float, decimal_ye
     return np.array([r.x, r.y, r.z]) / NT_PER_GAUSS
 
 
+def steps_per_sample(rate_hz: float, dt_s: float) -> int:
+    """Exchange steps between two samples of a sensor at ``rate_hz``; ValueError unless the rate divides the
+    exchange rate (a sensor sent at another rate than configured would carry the wrong noise)."""
+    ratio = 1.0 / (rate_hz * dt_s)
+    if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
+        raise ValueError(f"a sensor rate of {rate_hz:g} Hz does not divide the exchange rate {1.0 / dt_s:g} Hz")
+    return int(round(ratio))
+
+
 @dataclass
 class BaroSample:
     abs_pressure_hpa: float
@@ -115,7 +124,7 @@ class Px4Sensors:
         self._mag = np.zeros(3)
 
     def _every(self, rate_hz: float) -> int:
-        return max(1, int(round(1.0 / (rate_hz * self.dt_s))))
+        return steps_per_sample(rate_hz, self.dt_s)
 
     def imu(self, accel_b: np.ndarray, gyro_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """This step's accelerometer (m/s^2) and gyro (rad/s) samples, body FRD (reused buffers)."""

@@ -25,7 +25,7 @@ never pulls, as the ground would). On the stand the IMU feels gravity only.
 
 With a motion-capture frame (``mocap``: configs/mocap.toml) the plant is also the lab's motion capture:
 and sends no HIL_GPS (indoors there is no fix: a GPS home altitude AMSL before the vision origin would
-put PX4's home and its take-off altitude hundreds of metres off); every 1 / ``truth_rate_hz`` it sends
+put PX4's home and its take-off altitude hundreds of metres off); at px4_sim.toml's [mocap] rate it sends
 each PX4 its true pose and velocity in the plant's NED frame as
 external-vision ODOMETRY (:mod:`mavlink_bridge.vision_odometry`; simulator_mavlink publishes it as
 ``vehicle_visual_odometry``, which EKF2 fuses with mocap.toml's [px4] parameters), with the configured
@@ -56,7 +56,7 @@ from ground.sitl_config import SitlConfig
 from mavlink_bridge import hil
 from mavlink_bridge.vision_odometry import odometry_fields
 from sim_plant.plant import PlantFault
-from sim_plant.px4_sensors import Px4Sensors
+from sim_plant.px4_sensors import Px4Sensors, steps_per_sample
 from sim_plant.server import LockstepError, PlantServer, VehicleLink
 
 log = logging.getLogger("sim_plant")
@@ -114,13 +114,13 @@ class Px4PlantServer(PlantServer):
             self.plant.set_motor_commands(i, np.zeros(4))
         dt_s = self.dt_us * 1e-6
         self.px4_links = [Px4Link(Px4Sensors(px4, i, dt_s)) for i in (0, 1)]
-        self.truth_every = max(1, int(round(self.exchange_hz / px4.truth_rate_hz)))
+        self.truth_every = steps_per_sample(px4.truth_rate_hz, dt_s)
         self.stand_left_s: list[float | None] = [None, None]
         self.lockstep_s: float | None = None
         self._hook = sitl.release_hook_vehicle - 1
         self._acc_ned = np.zeros(3)
         self.mocap = mocap
-        self.mocap_every = 0 if mocap is None else max(1, int(round(self.exchange_hz / mocap.truth_rate_hz)))
+        self.mocap_every = 0 if mocap is None else steps_per_sample(px4.mocap_rate_hz, dt_s)
         self._mocap_rng = np.random.default_rng([px4.seed, MOCAP_STREAM])
         self._gps_vel = np.zeros(3)
 

@@ -11,7 +11,7 @@ import pytest
 
 from ground.geodesy import ned_from_geodetic
 from ground.kinematics import rot_body_to_ned
-from ground.px4_sim_config import ImuNoise, Px4SimConfig
+from ground.px4_sim_config import ImuNoise, Px4SimConfig, load_px4_sim
 from sim_plant.px4_sensors import Px4Sensors, isa_altitude_m, isa_pressure_pa, wmm_field_ned_gauss
 
 DT_S = 0.004  # the HIL exchange period at configs/gains.toml attitude_hz = 250
@@ -227,23 +227,32 @@ def test_gps_own_error_stays_stationary() -> None:
 # -- rates ---------------------------------------------------------------------------------------------------------
 
 
-def test_baro_and_gps_rates_at_250_hz() -> None:
-    """At the 250 Hz exchange the default 50 Hz barometer comes every 5 steps and the 10 Hz GPS every 25."""
+def test_sensor_rates_at_250_hz() -> None:
+    """At the 250 Hz exchange, with configs/px4_sim.toml's rates, the magnetometer, barometer and GPS come every
+    250 / rate steps exactly (each configured rate is a whole divisor of the exchange rate)."""
+    cfg = load_px4_sim()
+    s = Px4Sensors(cfg, 0, DT_S)
+    for every, rate in (
+        (s.mag_every, cfg.mag_rate_hz),
+        (s.baro_every, cfg.baro_rate_hz),
+        (s.gps_every, cfg.gps_rate_hz),
+    ):
+        assert every == 250.0 / rate, rate
+        assert 1.0 / (every * DT_S) == pytest.approx(rate, rel=1e-12)
+
+
+def test_dataclass_baro_and_gps_rates_at_250_hz() -> None:
+    """The dataclass defaults (50 Hz barometer, 10 Hz GPS) at 250 Hz: every 5 and every 25 steps."""
     cfg = Px4SimConfig()
     s = Px4Sensors(cfg, 0, DT_S)
     assert s.baro_every == 250 / cfg.baro_rate_hz == 5
     assert s.gps_every == 250 / cfg.gps_rate_hz == 25
 
 
-@pytest.mark.xfail(
-    reason="mag rate_hz 100 does not divide the 250 Hz exchange: _every rounds 2.5 steps to 2, so the magnetometer "
-    "is sent at 125 Hz (25 % above the configured rate) with no error, and its noise is scaled for 100 Hz",
-    strict=True,
-)
-def test_mag_rate_at_250_hz() -> None:
-    """The default 100 Hz magnetometer at the 250 Hz exchange should arrive at 100 Hz (every 250/100 steps); a
-    divider that cannot give it should be refused, not rounded silently (gains.toml refuses such a position_hz)."""
-    cfg = Px4SimConfig()
-    s = Px4Sensors(cfg, 0, DT_S)
-    assert s.mag_every == 250 / cfg.mag_rate_hz
-    assert 1.0 / (s.mag_every * DT_S) == pytest.approx(cfg.mag_rate_hz)
+def test_non_dividing_mag_rate_is_not_silently_changed() -> None:
+    """A 100 Hz magnetometer at the 250 Hz exchange (2.5 steps) cannot be honoured by a whole-step divider: the
+    sensors refuse it, naming the rate (as gains.toml refuses a position_hz that does not divide attitude_hz),
+    instead of sending it at another rate with noise scaled for this one."""
+    cfg = replace(Px4SimConfig(), mag_rate_hz=100.0)
+    with pytest.raises(ValueError, match="100 Hz does not divide the exchange rate 250 Hz"):
+        Px4Sensors(cfg, 0, DT_S)

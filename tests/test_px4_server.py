@@ -232,7 +232,7 @@ def test_malformed_stale_and_future_answers_are_refused_and_counted(tmp_path: Pa
 
 def test_the_motion_capture_sends_the_true_pose_and_no_gps(tmp_path: Path) -> None:
     """With a motion-capture frame the plant sends external-vision ODOMETRY (MAV_ESTIMATOR_TYPE_VISION, NED pose
-    and velocity) of each vehicle's true position at 125 Hz (100 Hz rounded to whole steps) and no HIL_GPS."""
+    and velocity) of each vehicle's true position at 125 Hz (px4_sim.toml [mocap] rate_hz) and no HIL_GPS."""
     _, fakes, _, err = fly(tmp_path, lambda i, k, t: (controls(0.0), False), 0.4, mocap=True)
     assert err is None
     odo = of_type(fakes[1], "ODOMETRY")

@@ -41,7 +41,6 @@ from ground.px4_sim_config import load_px4_sim
 from ground.runconfig import load_run_configs
 from ground.sitl_config import SitlConfig
 from ycable.launcher.children import (
-    FAIL_GRACE_S,
     STOP_GRACE_S,
     Child,
     SitlError,
@@ -321,20 +320,31 @@ def _px4_tail(log: Path, n: int = 12) -> str:
         return ""
 
 
+def _exited(run: Px4Run) -> list[str]:
+    """The processes that have ended, the root causes first (a PX4 instance, then the plant, then the
+    controllers: a dead PX4 makes its vehicle fall and the plant fault), each with its last log lines."""
+    out = []
+    for i, (proc, inst, log) in enumerate(run.px4):
+        if proc.poll() is not None:
+            out.append(f"px4_{i + 1} (PX4 instance {inst}) exited (code {proc.returncode}); its last log lines:\n"
+                       f"{_px4_tail(log)}")  # fmt: skip
+    for name in ("plant", "offboard1", "offboard2"):
+        c = next((c for c in run.children if c.name == name), None)
+        if c is not None and c.proc.poll() is not None:
+            out.append(f"{c.name} exited (code {c.proc.returncode}); its last log lines:\n{c.tail()}")
+    return out
+
+
 def _watch(run: Px4Run, wall_bound_s: float) -> None:
     """Until vehicle 1's controller finishes: any other process that ends first is a failure, named."""
     v1 = run.child("offboard1")
     deadline = time.monotonic() + wall_bound_s
     while v1.proc.poll() is None:
-        for c in run.children:
-            if c is not v1 and c.proc.poll() is not None:
-                time.sleep(FAIL_GRACE_S)
-                raise SitlError(f"{c.name} exited early (code {c.proc.returncode}); its last log lines:\n{c.tail()}")
-        for i, (proc, _inst, log) in enumerate(run.px4):
-            if proc.poll() is not None:
-                time.sleep(FAIL_GRACE_S)
-                raise SitlError(f"px4_{i + 1} (PX4 instance {_inst}) exited early (code {proc.returncode}); "
-                                f"its last log lines:\n{_px4_tail(log)}")  # fmt: skip
+        early = [e for e in _exited(run) if not e.startswith("offboard1 ")]
+        if early:
+            first, *rest = early
+            also = "".join(f"\n-- then: {e}" for e in rest)
+            raise SitlError(f"{first}{also}")
         if time.monotonic() > deadline:
             raise SitlError(f"offboard1 did not finish the mission in {wall_bound_s:.0f} s:\n{v1.tail()}")
         time.sleep(0.05)
