@@ -25,8 +25,8 @@ class Px4SimConfig:
     seed: int = 1
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)  # lat deg, lon deg, alt m AMSL
     utc_start_s: float = 1797724800.0
-    accel: ImuNoise = ImuNoise(0.004, 0.006, 300.0, 0.196)
-    gyro: ImuNoise = ImuNoise(0.0003394, 3.8785e-05, 1000.0, 0.0087)
+    accel: ImuNoise = ImuNoise(0.00637, 0.0, 300.0, 0.0)
+    gyro: ImuNoise = ImuNoise(0.0008726646, 0.0, 1000.0, 0.0)
     mag_rate_hz: float = 125.0
     mag_noise_density: float = 0.0004
     mag_decimal_year: float = 2026.97

@@ -140,8 +140,10 @@ def test_imu_white_noise_std(which: str) -> None:
 @pytest.mark.parametrize("which", ["accel", "gyro"])
 def test_imu_turn_on_bias_std_across_seeds(which: str) -> None:
     """The turn-on bias is drawn once per run with std turn_on_bias per axis: across 300 seeds (900 draws) its
-    std is within 15 % of the configured value (the sampling error is ~2.4 %)."""
+    std is within 15 % of the configured value (the sampling error is ~2.4 %). Gazebo Classic's IMU has none, so
+    the defaults are 0: a non-zero one is set here."""
     base = Px4SimConfig()
+    base = replace(base, **{which: replace(getattr(base, which), turn_on_bias=0.2 if which == "accel" else 0.01)})
     biases = np.array([getattr(Px4Sensors(replace(base, seed=seed), 0, DT_S), which).bias for seed in range(300)])
     expected = getattr(base, which).turn_on_bias
     assert float(biases.std(ddof=1)) == pytest.approx(expected, rel=0.15)

@@ -152,7 +152,7 @@ def test_sensors_arrive_every_step_with_their_fields_and_rates(tmp_path: Path) -
     assert len(gps) == len(range(0, len(times), 25)) and all(g.fix_type == 3 for g in gps)
     assert len(of_type(f, "HIL_STATE_QUATERNION")) == len(times)
     acc_z = np.array([m.zacc for m in sensors])
-    assert abs(acc_z.mean() + 9.8) < 0.3  # gravity plus the turn-on bias (0.196 m/s^2 1 sigma)
+    assert abs(acc_z.mean() + 9.8) < 0.04  # gravity; white noise 0.1 m/s^2 per sample: 5 sigma of a 250-mean
     p = np.array([m.abs_pressure for m in sensors])[baro]
     assert abs(p.mean() - 1013.25 * (1 - 0.0065 * 489.0 / 288.15) ** 5.25588) < 0.05  # hPa; vehicle 1 is 1 m up
     assert stats["vehicles_lost"] == []

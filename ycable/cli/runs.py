@@ -28,6 +28,7 @@ from ycable.launcher.sitl_px4 import run_sitl_px4
 from ycable.outputs import run_folder as output
 from ycable.outputs.result import RunResult
 from ycable.outputs.tlog_result import find_tlogs, result_from_tlogs
+from ycable.process import install_stop_handlers
 from ycable.tools.argtypes import positive_float
 
 
@@ -47,6 +48,12 @@ def cmd_plot(args: argparse.Namespace) -> int:
             out_dir.mkdir(parents=True, exist_ok=True)
             eprint(f"from {', '.join(str(t) for t in tlogs)}: {result.data.shape[0]} samples")
     figures = plots.draw_all(result, out_dir, walls=walls)
+    if src.is_dir() and not args.from_tlog:
+        from ycable.outputs import ulog
+
+        px4 = ulog.draw_run(src)  # a --px4 run: PX4's own view from its ULogs
+        if px4 is not None:
+            figures.append(px4)
     for f in figures:
         print(f)
     return EXIT_OK
@@ -67,6 +74,9 @@ def register_plot(sub: Any) -> None:
 
 def cmd_sitl(args: argparse.Namespace) -> int:
     """Run a scenario as three processes (plant, two flight stacks) over MAVLink and Zenoh."""
+    # SIGTERM (and SIGINT, which a shell's background job ignores) unwind through the launchers' cleanup, so
+    # that stopping the launcher stops every process it started (PX4 instances included)
+    install_stop_handlers()
 
     with user_input():
         setup = load_setup(args)
@@ -155,6 +165,12 @@ def _sitl_px4(args: argparse.Namespace, setup: Setup) -> int:
         eprint(f"error: {exc}")
         return EXIT_RUNTIME_ERROR
     report_run(result, out_dir, args, setup)
+    if not args.no_plots:
+        from ycable.outputs import ulog
+
+        fig = ulog.draw_run(out_dir, same_frame=args.px4_frame == "mocap")
+        if fig is not None and not args.json:
+            print(f"  PX4's view (from the ULogs): {fig.name}")
     if not args.json:
         print("  ULogs: " + ", ".join(result.summary.get("ulogs", [])) + "  (pyulog: ulog_info, ulog2csv)")
     return EXIT_OK

@@ -62,6 +62,7 @@ from ycable.launcher.px4_process import (
     stop_instance,
     wait_ready,
 )
+from ycable.outputs import ulog
 from ycable.outputs.result import RunResult
 
 PX4_MODEL = "none_iris"  # PX4's airframe 10016: simulator_mavlink, quad X; our parameters on top
@@ -248,6 +249,12 @@ def run_sitl_px4(
     )
     result.summary["px4"] = {k: meta[k] for k in ("instances", "sysids", "px4_only", "frame", "ready_wall_s")}
     result.summary["ulogs"] = sorted(p.name for p in out_dir.glob("*.ulg"))
+    truths = ulog.plant_truths(out_dir)
+    try:
+        result.summary["px4_ulogs"] = [ulog.summary(p, None if truths is None else truths[i], frame == "mocap")
+                                       for i, p in enumerate(ulog.run_ulogs(out_dir))]  # fmt: skip
+    except (OSError, ValueError, KeyError) as exc:  # a truncated log (PX4 killed) must not lose the run
+        result.summary["px4_ulogs"] = f"unreadable: {exc}"
     return result
 
 

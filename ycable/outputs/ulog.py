@@ -126,3 +126,30 @@ def fig_px4(ulogs: list[Path], path: Path, truths: list[Truth] | None = None, sa
         ax.legend(fontsize=plots.LEGEND_FONTSIZE, loc="upper right")
     fig.suptitle("PX4's own logs (ULog)")
     return plots._finish(fig, path)  # noqa: SLF001  (the shared save of every figure)
+
+
+def run_ulogs(run_dir: Path) -> list[Path]:
+    """A ``--px4`` run folder's ULogs, one per vehicle (its first: PX4 starts a new one at each arming)."""
+    found = []
+    for i in (1, 2):
+        logs = sorted(run_dir.glob(f"vehicle{i}_*.ulg"))
+        if logs:
+            found.append(logs[0])
+    return found
+
+
+def plant_truths(run_dir: Path) -> list[Truth] | None:
+    """Both vehicles' true positions from the plant's rows (PX4's clock), or None without them."""
+    path = run_dir / "plant_rows.npy"
+    if not path.exists():
+        return None
+    rows = np.load(path)
+    return [(rows[:, 0], rows[:, 1:4]), (rows[:, 0], rows[:, 4:7])]  # ground.log_rows: t, pos1, pos2, ...
+
+
+def draw_run(run_dir: Path, same_frame: bool = True) -> Path | None:
+    """fig_px4.png of a ``--px4`` run folder; None if it holds no ULog."""
+    ulogs = run_ulogs(run_dir)
+    if not ulogs:
+        return None
+    return fig_px4(ulogs, run_dir / "fig_px4.png", plant_truths(run_dir), same_frame)
