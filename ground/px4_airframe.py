@@ -5,7 +5,8 @@ PX4's control allocation needs the rotor geometry (CA_ROTORi_PX/PY), each rotor'
 model (THR_MDL_FAC) and the hover thrust (MPC_THR_HOVER). All follow from the plant's rotor model:
 speed = w_max u, thrust = k_f w^2, so thrust = k_f w_max^2 u^2 (THR_MDL_FAC = 1) and a collective command
 T_n gives T_n * 4 k_f w_max^2 of thrust. Each vehicle carries its own weight and half the payload's.
-The rate-loop gains are scaled by torque authority (configs/px4_airframe.toml [rate_gains]).
+The rate-loop gains are scaled by torque authority (configs/px4_airframe.toml [rate_gains]); the limits
+(tilt, thrust range, speeds) are offboard.toml's [limits], which already carry PX4's names.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 from ground.airframe import MOTOR_DIR_X, MOTOR_DIR_Y, MOTOR_YAW_SIGN
 from ground.config import VehicleParams
 from ground.config_file import CONFIG_DIR, Table, read_toml
+from ground.offboard_config import OffboardConfig
 
 PARAM_NAME_MAX = 16
 
@@ -47,8 +49,24 @@ def geometry_params(vehicle: VehicleParams) -> dict[str, float]:
     return out
 
 
-def load_px4_airframe(vehicle: VehicleParams, path: str | Path | None = None) -> dict[str, float]:
-    """Every parameter PX4 gets for our airframe: the derived ones, the scaled rate gains, the file's [params]."""
+def limit_params(ocfg: OffboardConfig) -> dict[str, float]:
+    """offboard.toml's [limits] for PX4's own loops: the same names, the same meaning (tilt, thrust range,
+    speeds), so PX4's take-off, hold and position control stay inside what the offboard path allows."""
+    return {
+        "MPC_TILTMAX_AIR": round(math.degrees(ocfg.tilt_max_rad), 4),
+        "MPC_THR_MIN": ocfg.thrust_min,
+        "MPC_THR_MAX": ocfg.thrust_max,
+        "MPC_XY_VEL_MAX": ocfg.vel_xy_max_m_s,
+        "MPC_Z_VEL_MAX_UP": ocfg.vel_z_max_up_m_s,
+        "MPC_Z_VEL_MAX_DN": ocfg.vel_z_max_dn_m_s,
+    }
+
+
+def load_px4_airframe(
+    vehicle: VehicleParams, path: str | Path | None = None, ocfg: OffboardConfig | None = None
+) -> dict[str, float]:
+    """Every parameter PX4 gets for our airframe: the derived ones, the scaled rate gains, the file's [params],
+    and (given ``ocfg``) the offboard path's limits."""
     path = Path(path) if path else CONFIG_DIR / "px4_airframe.toml"
     root = Table(read_toml(path), path)
     fixed, rates = root.table("params"), root.table("rate_gains")
@@ -67,6 +85,8 @@ def load_px4_airframe(vehicle: VehicleParams, path: str | Path | None = None) ->
         params[name] = round(value * scale, 5)
     for t in (root, fixed, rates):
         t.done()
+    if ocfg is not None:
+        params.update(limit_params(ocfg))
     if not all(math.isfinite(v) for v in params.values()):
         raise root.error("params", "a derived parameter is not finite (check vehicle.toml)")
     return params

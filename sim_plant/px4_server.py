@@ -58,10 +58,10 @@ from mavlink_bridge.vision_odometry import odometry_fields
 from sim_plant.plant import PlantFault
 from sim_plant.px4_sensors import Px4Sensors, steps_per_sample
 from sim_plant.server import LockstepError, PlantServer, VehicleLink
+from sim_plant.vehicle_mode import ROWS_CHUNK
 
 log = logging.getLogger("sim_plant")
 
-ROWS_CHUNK = 4096
 MOCAP_STREAM = 2_000_003  # the generator key of the motion capture's noise (never a vehicle index)
 GRIP_LEVEL = 0.5  # |gripper output| above this is a grab (+) or a release (-) command
 ARMED_FLAG = 128  # HIL_ACTUATOR_CONTROLS mode: MAV_MODE_FLAG_SAFETY_ARMED
@@ -88,7 +88,7 @@ class Px4Link:
     gripper_grabbed: bool = False
     stale: int = 0  # actuator answers for an older step (not applied)
     answers: int = 0
-    gripper: list[float] = field(default_factory=list)  # (t, value) of every gripper output change
+    grab_s: list[float] = field(default_factory=list)  # when its gripper output went to grab (armed)
 
 
 class Px4PlantServer(PlantServer):
@@ -122,7 +122,6 @@ class Px4PlantServer(PlantServer):
         self.mocap = mocap
         self.mocap_every = 0 if mocap is None else steps_per_sample(px4.mocap_rate_hz, dt_s)
         self._mocap_rng = np.random.default_rng([px4.seed, MOCAP_STREAM])
-        self._gps_vel = np.zeros(3)
 
     # -- PX4's messages ---------------------------------------------------------------------------
     def _handle(self, link: VehicleLink, stream: hil.MavlinkStream, m: object) -> None:
@@ -166,7 +165,7 @@ class Px4PlantServer(PlantServer):
             return
         if value > GRIP_LEVEL and not px.gripper_grabbed:
             px.gripper_grabbed = True
-            px.gripper.append(self.plant.t_s)
+            px.grab_s.append(self.plant.t_s)
         elif value < -GRIP_LEVEL and px.gripper_grabbed and not self.plant.released:
             self.plant.release_payload()
             self.release_t_s = self.plant.t_s
@@ -313,7 +312,7 @@ class Px4PlantServer(PlantServer):
                     "armed": px.armed,
                     "answers": px.answers,
                     "stale_answers": px.stale,
-                    "gripper_grab_s": px.gripper,
+                    "gripper_grab_s": px.grab_s,
                 }
                 for px in self.px4_links
             ],  # fmt: skip

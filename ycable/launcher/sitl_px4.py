@@ -36,6 +36,7 @@ from pymavlink import mavutil
 
 from ground.config_file import CONFIG_DIR
 from ground.mocap_config import load_mocap
+from ground.offboard_config import load_offboard
 from ground.px4_airframe import load_px4_airframe
 from ground.px4_sim_config import load_px4_sim
 from ground.runconfig import load_run_configs
@@ -164,7 +165,7 @@ def run_sitl_px4(
     if frame not in FRAMES:
         raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
     cdir = config_dir or CONFIG_DIR
-    airframe = load_px4_airframe(cfgs.vehicle, cdir / "px4_airframe.toml")
+    airframe = load_px4_airframe(cfgs.vehicle, cdir / "px4_airframe.toml", load_offboard(cdir / "offboard.toml"))
     boot = dict(airframe)
     origin_tick = None
     if frame == "mocap":  # EKF2 fuses the plant's motion capture only, and needs its global origin from us
