@@ -44,7 +44,7 @@ class Px4SimConfig:
     gps_satellites: int = 16
     gps_eph_m: float = 0.4
     gps_epv_m: float = 0.6
-    truth_rate_hz: float = 250.0
+    truth_rate_hz: float = 50.0
     mocap_rate_hz: float = 125.0
     gripper_channel: int = 4
     source_file: str = field(default="", compare=False)

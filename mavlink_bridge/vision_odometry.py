@@ -38,6 +38,7 @@ class LabSample(Protocol):
     vel_ned_m_s: tuple[float, float, float]
     rates_rad_s: tuple[float, float, float]
 
+
 MAV_FRAME_LOCAL_NED = 1
 MAV_ESTIMATOR_TYPE_VISION = 2  # MAVLink: 0 unknown, 1 naive (PX4 then ignores the covariances), 2 vision
 COVARIANCE_LEN = 21  # upper-right triangle of a 6x6, row-major

@@ -58,7 +58,7 @@ from mavlink_bridge.vision_odometry import odometry_fields
 from sim_plant.plant import PlantFault
 from sim_plant.px4_sensors import Px4Sensors, steps_per_sample
 from sim_plant.server import LockstepError, PlantServer, VehicleLink
-from sim_plant.vehicle_mode import ROWS_CHUNK
+from sim_plant.vehicle_mode import LATE_WARN_S, ROWS_CHUNK
 
 log = logging.getLogger("sim_plant")
 
@@ -116,6 +116,9 @@ class Px4PlantServer(PlantServer):
         self.px4_links = [Px4Link(Px4Sensors(px4, i, dt_s)) for i in (0, 1)]
         self.truth_every = steps_per_sample(px4.truth_rate_hz, dt_s)
         self.stand_left_s: list[float | None] = [None, None]
+        self.max_behind_wall_s = 0.0  # worst lateness against the wall clock (a stalled host shows here)
+        self.late_events = 0
+        self._late = False
         self.lockstep_s: float | None = None
         self._hook = sitl.release_hook_vehicle - 1
         self._acc_ned = np.zeros(3)
@@ -271,7 +274,16 @@ class Px4PlantServer(PlantServer):
         """Lockstep with every instance that has answered once, then wait for the wall clock (times speed)."""
         t_us = self._clock_us()
         booting = [lk for lk in self.links if not lk.lost and not self.px4_links[lk.index].answered_once]
+        behind = time.perf_counter() - (wall0 + self.plant.t_s / self.speed)
+        if behind > self.max_behind_wall_s:
+            self.max_behind_wall_s = behind
+        if behind > LATE_WARN_S and not self._late:
+            self._late = True
+            self.late_events += 1
+            log.warning("plant %.2f s behind the wall clock at t = %.2f s (the host cannot keep PX4 in real time)",
+                        behind, self.plant.t_s)  # fmt: skip
         while (delay := wall0 + self.plant.t_s / self.speed - time.perf_counter()) > 0:
+            self._late = False
             self._service(delay)
         deadline = time.monotonic() + self.sitl.lockstep_timeout_s
         while True:
@@ -296,6 +308,8 @@ class Px4PlantServer(PlantServer):
             "steps": steps,
             "sim_time_s": p.t_s,
             "lockstep_from_s": self.lockstep_s,
+            "max_behind_wall_s": self.max_behind_wall_s,
+            "late_events": self.late_events,
             "stand_left_s": self.stand_left_s,
             "tension_min_n": p.min_tension_n if math.isfinite(p.min_tension_n) else None,
             "slack_events": p.slack_events,

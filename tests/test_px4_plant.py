@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from px4_sitl import SKIP_REASON, px4_dir
 
-from ycable.launcher.children import SitlError
+from ycable.launcher.children import SitlError, port_free
 from ycable.launcher.px4_process import instance_running
 from ycable.launcher.sitl_px4 import Px4Run, run_sitl_px4
 
@@ -28,17 +28,6 @@ pytestmark = [pytest.mark.processes, pytest.mark.skipif(px4_dir() is None, reaso
 FIRST = 8  # PX4 instances 8 and 9: away from the default 0/1 and the benches' 4/5
 SKIP_S = 10.0  # the issue's "after the first 10 s"
 NAV_STATE_OFFBOARD = 14
-
-
-def _free(port: int, kind: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        if kind == socket.SOCK_STREAM:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
 
 
 def _nothing_left(run: Px4Run) -> None:
@@ -51,9 +40,9 @@ def _nothing_left(run: Px4Run) -> None:
             os.killpg(proc.pid, 0)  # its whole process group is gone
         assert not instance_running(inst)
     for port in run.sitl.hil_ports:
-        assert _free(port, socket.SOCK_STREAM)
+        assert port_free(port)
     for port in run.sitl.api_remote_ports:
-        assert _free(port, socket.SOCK_DGRAM)
+        assert port_free(port, socket.SOCK_DGRAM)
 
 
 def test_two_px4_fly_the_formation_in_the_plant_and_leave_their_ulogs(tmp_path: Path) -> None:
@@ -76,6 +65,24 @@ def test_two_px4_fly_the_formation_in_the_plant_and_leave_their_ulogs(tmp_path: 
         ulog = pyulog.ULog(str(tmp_path / name), ["vehicle_status"])
         nav = ulog.get_dataset("vehicle_status").data["nav_state"]
         assert (nav == NAV_STATE_OFFBOARD).any()
+    for s in result.summary["px4_ulogs"]:  # type: ignore[union-attr]
+        assert [n for _, n in s["nav_states"]][-1] == "OFFBOARD" and not s["failsafe_ever"]
+        assert s["estimate_error_m"]["max"] < 0.05  # EKF2 on the plant's motion capture, against the plant's truth
+        assert abs(s["hover_thrust_estimate"]["offboard_end"] - 0.41) < 0.03  # MPC_THR_HOVER: half the payload
+
+
+def test_the_px4_only_baseline_flies_the_references_with_px4s_own_position_control(tmp_path: Path) -> None:
+    """--px4-only: no cooperative controller (the run says so: UDE off, harness sitl-px4-only); both vehicles
+    fly OFFBOARD position setpoints; the result is built from the plant's truth like the cooperative run's."""
+    handles: list[Px4Run] = []
+    result = run_sitl_px4("scenario1", tmp_path, px4_dir(), px4_only=True, duration_s=20.0, first_instance=FIRST,
+                          on_started=handles.append)  # fmt: skip
+    _nothing_left(handles[0])
+    assert result.summary["harness"] == "sitl-px4-only" and result.summary["ude"] is False
+    t = result.col("t_s")
+    assert t[-1] >= 19.0 and np.isfinite(result.col("L_m")).all()
+    for s in result.summary["px4_ulogs"]:  # type: ignore[union-attr]
+        assert "OFFBOARD" in [n for _, n in s["nav_states"]]
 
 
 @pytest.mark.parametrize("victim", ["px4_2", "offboard2", "plant"])

@@ -134,7 +134,7 @@ def of_type(f: FakePx4, kind: str) -> list[object]:
 
 def test_sensors_arrive_every_step_with_their_fields_and_rates(tmp_path: Path) -> None:
     """One HIL_SENSOR per 4 ms step, stamped with simulated time; IMU always, the magnetometer every 2nd step
-    (125 Hz), the barometer every 5th (50 Hz), HIL_GPS every 25th (10 Hz) and HIL_STATE_QUATERNION every step;
+    (125 Hz), the barometer every 5th (50 Hz), HIL_GPS every 25th (10 Hz) and HIL_STATE_QUATERNION every 5th (50 Hz);
     on the stand the accelerometer reads -g on body z and the barometer the ISA pressure at 489 m AMSL."""
     stats, fakes, _, err = fly(tmp_path, lambda i, k, t: (controls(0.0), False), 1.0)
     assert err is None
@@ -150,7 +150,7 @@ def test_sensors_arrive_every_step_with_their_fields_and_rates(tmp_path: Path) -
     assert np.array_equal(np.flatnonzero(baro), np.arange(0, len(times), 5))
     gps = of_type(f, "HIL_GPS")
     assert len(gps) == len(range(0, len(times), 25)) and all(g.fix_type == 3 for g in gps)
-    assert len(of_type(f, "HIL_STATE_QUATERNION")) == len(times)
+    assert len(of_type(f, "HIL_STATE_QUATERNION")) == len(range(0, len(times), 5))  # 50 Hz
     acc_z = np.array([m.zacc for m in sensors])
     assert abs(acc_z.mean() + 9.8) < 0.04  # gravity; white noise 0.1 m/s^2 per sample: 5 sigma of a 250-mean
     p = np.array([m.abs_pressure for m in sensors])[baro]

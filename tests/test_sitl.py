@@ -22,7 +22,7 @@ from ground.config import load_gains, load_vehicle
 from ground.peer_packet import PeerPacket
 from ground.scenario import load_scenario
 from ycable.harness.sim import Simulation
-from ycable.launcher.children import SitlError, free_ports
+from ycable.launcher.children import SitlError, free_ports, port_free
 from ycable.launcher.sitl import SitlRun, run_sitl
 from ycable.outputs.result import RunResult
 from zenoh_link.codec import PACKET_SIZE, encode
@@ -50,13 +50,7 @@ def sitl_dir(tmp_path_factory: pytest.TempPathFactory) -> str:
 
 def _port_is_free(port: int) -> bool:
     """Nobody listens on it (SO_REUSEADDR: connections lingering in TIME_WAIT do not count)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
+    return port_free(port)
 
 
 def test_sitl_matches_the_in_process_run_within_a_millimetre(sitl_dir: str) -> None:

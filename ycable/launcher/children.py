@@ -39,6 +39,29 @@ def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
             s.close()
 
 
+def port_free(port: int, kind: int = socket.SOCK_STREAM, host: str = "127.0.0.1") -> bool:
+    """Nobody has ``port`` bound (TCP: with SO_REUSEADDR, so connections lingering in TIME_WAIT do not count)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        if kind == socket.SOCK_STREAM:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def offboard_argv(i: int, args: list[str], duration_s: float | None) -> list[str]:
+    """``ycable offboard --instance i ARGS`` as a launcher runs it: the mission duration if given, and vehicle 1
+    (it keeps the mission clock) exits when the mission is flown."""
+    argv = [*ycable_argv("offboard", "--instance", str(i)), *args]
+    if duration_s is not None:
+        argv += ["--duration", repr(duration_s)]
+    if i == 0:
+        argv.append("--exit-at-end")
+    return argv
+
+
 @dataclass
 class Child:
     name: str

@@ -26,6 +26,7 @@ from ycable.launcher.children import (
     Child,
     SitlError,
     free_ports,
+    offboard_argv,
     spawn,
     stop_all,
     ycable_argv,
@@ -69,13 +70,9 @@ def run_sitl_offboard(
     try:
         run.children.append(spawn("plant", plant_argv, out_dir))
         for i in (0, 1):
-            argv = [*ycable_argv("offboard", "--instance", str(i)),
-                    "--vehicle", f"udpin:{sitl.hil_host}:{sitl.api_remote_ports[i]}", "--arm",
-                    "--gcs", f"udpout:{sitl.hil_host}:{sitl.gcs_port}", "--scenario", scenario, *common]  # fmt: skip
-            if duration_s is not None:
-                argv += ["--duration", repr(duration_s)]
-            if i == 0:
-                argv.append("--exit-at-end")
+            argv = offboard_argv(i, ["--vehicle", f"udpin:{sitl.hil_host}:{sitl.api_remote_ports[i]}", "--arm",
+                                     "--gcs", f"udpout:{sitl.hil_host}:{sitl.gcs_port}", "--scenario", scenario,
+                                     *common], duration_s)  # fmt: skip
             run.children.append(spawn(f"offboard{i + 1}", argv, out_dir))
         if on_started is not None:
             on_started(run)

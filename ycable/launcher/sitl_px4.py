@@ -46,6 +46,8 @@ from ycable.launcher.children import (
     Child,
     SitlError,
     free_ports,
+    offboard_argv,
+    port_free,
     spawn,
     stop_all,
     ycable_argv,
@@ -72,6 +74,7 @@ READY_TIMEOUT_S = 120.0  # boot, the simulator connection, EKF2's GPS checks (wa
 START_MARGIN_S = 60.0  # arming, take-off, the switch to OFFBOARD (wall clock, before the mission)
 FRAMES = ("mocap", "gps")  # the plant as the lab's motion capture (one shared frame), or GPS only
 PARAM_TOLERANCE = 1e-4  # float32 storage of a value we set: relative
+MISSION_COMPLETE = "mission complete"  # a controller's handed_back_because when the mission was flown
 
 
 @dataclass
@@ -94,31 +97,13 @@ def free_first_instance(start: int = 0) -> int:
         if any(instance_running(k + i) for i in (0, 1)):
             continue
         try:
-            free = [_port_free(HIL_BASE_PORT + k + i) and _udp_free(OFFBOARD_PORT_BASE + k + i) for i in (0, 1)]
+            free = [port_free(HIL_BASE_PORT + k + i) and port_free(OFFBOARD_PORT_BASE + k + i, socket.SOCK_DGRAM)
+                    for i in (0, 1)]  # fmt: skip
         except OSError:
             continue
         if all(free):
             return k
     raise SitlError(f"no two free PX4 instances between {start} and {start + 20}")
-
-
-def _port_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def _udp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
 
 
 def offboard_config_for(out: Path, frame: str, source: Path | None = None) -> Path:
@@ -228,13 +213,8 @@ def run_sitl_px4(
             run.children.append(spawn("offboard1", argv, out_dir))
         else:
             for i in (0, 1):
-                argv = ycable_argv("offboard", "--instance", str(i), "--scenario", scenario, "--vehicle", urls[i],
-                                   "--sysid", str(k + i + 1), "--takeoff", "--offboard-config", str(ocfg),
-                                   *common)  # fmt: skip
-                if duration_s is not None:
-                    argv += ["--duration", repr(duration_s)]
-                if i == 0:
-                    argv.append("--exit-at-end")
+                argv = offboard_argv(i, ["--scenario", scenario, "--vehicle", urls[i], "--sysid", str(k + i + 1),
+                                         "--takeoff", "--offboard-config", str(ocfg), *common], duration_s)  # fmt: skip
                 run.children.append(spawn(f"offboard{i + 1}", argv, out_dir))
         if on_started is not None:
             on_started(run)
@@ -245,6 +225,7 @@ def run_sitl_px4(
     _stop(run)
     meta["wall_s"] = time.perf_counter() - wall0
     (out_dir / "px4_run.json").write_text(json.dumps(meta, indent=2, default=str))
+    _mission_flown(out_dir, px4_only)
     result = offboard_result(
         out_dir, cfgs, float(meta["wall_s"]), harness="sitl-px4-only" if px4_only else "sitl-px4", ude=not px4_only
     )
@@ -268,7 +249,7 @@ def _await_listening(run: Px4Run, sitl: SitlConfig, timeout_s: float = 60.0) -> 
     first connection to a port is its vehicle's), so that a plant failing at start is a clear error."""
     deadline = time.monotonic() + timeout_s
     plant = run.child("plant")
-    while any(_port_free(p) for p in sitl.hil_ports):
+    while any(port_free(p) for p in sitl.hil_ports):
         if plant.proc.poll() is not None:
             raise SitlError(f"plant exited at start (code {plant.proc.returncode}):\n{plant.tail()}")
         if time.monotonic() > deadline:
@@ -359,6 +340,28 @@ def _watch(run: Px4Run, wall_bound_s: float) -> None:
     v1.returncode = v1.proc.returncode
     if v1.returncode != 0:
         raise SitlError(f"offboard1 failed (exit code {v1.returncode}); its last log lines:\n{v1.tail()}")
+
+
+def _mission_flown(out: Path, px4_only: bool) -> None:
+    """A mission that ended early (a controller handed back: telemetry, peer, frame, a failsafe) is a failed
+    run, whatever the exit codes: SitlError with each vehicle's reason and how far the host lagged."""
+    reasons = []
+    for i in (1, 2):
+        try:
+            reasons.append(json.loads((out / f"offboard{i}_stats.json").read_text())["handed_back_because"])
+        except (OSError, ValueError, KeyError):
+            reasons.append("no stats")
+        if px4_only:
+            break  # one process flies both
+    if reasons[0] == MISSION_COMPLETE:
+        return
+    try:
+        lag = json.loads((out / "plant_stats.json").read_text()).get("max_behind_wall_s")
+    except (OSError, ValueError):
+        lag = None
+    why = "; ".join(f"vehicle {i + 1}: {r}" for i, r in enumerate(reasons))
+    host = "" if lag is None else f" (the plant fell up to {lag:.2f} s behind the wall clock)"
+    raise SitlError(f"the mission was not flown to its end: {why}{host}; the records are in {out}")
 
 
 def _interrupt(c: Child, timeout_s: float) -> None:
