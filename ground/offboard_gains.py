@@ -15,7 +15,7 @@ from ground.config import ChannelGains, Gains
 from ground.config_file import CONFIG_DIR, Table, read_toml
 
 OFFBOARD_CHANNELS = ("x", "y", "z")  # the channels the offboard path closes (the autopilot flies yaw)
-MODEL_NAMES = ("px4", "ardupilot")
+MODEL_NAMES = ("px4", "px4_plant", "ardupilot")  # px4_plant: PX4 flying our airframe in the plant (--px4)
 
 
 @dataclass(frozen=True)

@@ -147,7 +147,7 @@ def test_airframe_variant_helper_loads_unchanged(tmp_path: Path) -> None:
     path = variant(tmp_path, AIRFRAME_TOML, r"^PD_GRIPPER_TO = 0\.5", "PD_GRIPPER_TO = 0.5")
     v = load_vehicle()
     assert load_px4_airframe(v, path) == load_px4_airframe(v)
-    sim = variant(tmp_path, SIM_TOML, r"^accel_noise_density = 0\.004", "accel_noise_density = 0.004")
+    sim = variant(tmp_path, SIM_TOML, r"^accel_noise_density = ([0-9.e+-]+)", r"accel_noise_density = \1")
     assert load_px4_sim(sim) == load_px4_sim()
 
 
@@ -167,7 +167,7 @@ def test_airframe_rejects_unknown_rate_gains_key(tmp_path: Path) -> None:
 
 def test_sim_rejects_negative_noise_density(tmp_path: Path) -> None:
     """A negative accelerometer noise density is meaningless and refused, naming imu.accel_noise_density."""
-    path = variant(tmp_path, SIM_TOML, r"^accel_noise_density = 0\.004", "accel_noise_density = -0.004")
+    path = variant(tmp_path, SIM_TOML, r"^accel_noise_density = [0-9.e+-]+", "accel_noise_density = -0.004")
     err = config_error(load_px4_sim, path)
     assert err.key == "imu.accel_noise_density"
 

@@ -66,7 +66,8 @@ def test_two_px4_fly_the_formation_in_the_plant_and_leave_their_ulogs(tmp_path: 
         nav = ulog.get_dataset("vehicle_status").data["nav_state"]
         assert (nav == NAV_STATE_OFFBOARD).any()
     for s in result.summary["px4_ulogs"]:  # type: ignore[union-attr]
-        assert [n for _, n in s["nav_states"]][-1] == "OFFBOARD" and not s["failsafe_ever"]
+        states = [n for _, n in s["nav_states"]]
+        assert states[-2:] == ["OFFBOARD", "AUTO.LOITER"] and not s["failsafe_ever"]  # flown, then handed back
         assert s["estimate_error_m"]["max"] < 0.05  # EKF2 on the plant's motion capture, against the plant's truth
         assert abs(s["hover_thrust_estimate"]["offboard_end"] - 0.41) < 0.03  # MPC_THR_HOVER: half the payload
 

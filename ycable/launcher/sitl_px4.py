@@ -214,7 +214,8 @@ def run_sitl_px4(
         else:
             for i in (0, 1):
                 argv = offboard_argv(i, ["--scenario", scenario, "--vehicle", urls[i], "--sysid", str(k + i + 1),
-                                         "--takeoff", "--offboard-config", str(ocfg), *common], duration_s)  # fmt: skip
+                                         "--takeoff", "--offboard-config", str(ocfg), "--autopilot-model", "px4_plant",
+                                         *common], duration_s)  # fmt: skip
                 run.children.append(spawn(f"offboard{i + 1}", argv, out_dir))
         if on_started is not None:
             on_started(run)

@@ -68,6 +68,7 @@ class VehicleOptions:
     exit_at_end: bool = False  # vehicle 1: hand back and stop when the mission's duration has elapsed
     target_system: int | None = None  # the autopilot's system id (default: sitl.toml [mavlink] system_ids)
     takeoff: bool = False  # take off with the autopilot's own take-off (PX4) before engaging
+    autopilot_model: str | None = None  # offboard_gains.toml [model.NAME] of the lag-aware UDE (default: autopilot)
 
 
 class VehicleController:
@@ -118,9 +119,10 @@ class VehicleController:
             self.peer = LatestPeer(self.zenoh, ocfg.peer_timeout_s)
             self.fs = FlightStack(vid, cfgs.vehicle, gains, self.peer, self.mission)
             if cfgs.offboard_gains.lag_aware:  # the UDE compares with what the autopilot delivers
-                model = cfgs.offboard_gains.models[opts.autopilot]
+                model_name = opts.autopilot_model or opts.autopilot
+                model = cfgs.offboard_gains.models[model_name]
                 self.fs.use_autopilot_response(AutopilotResponse(model, 1.0 / ocfg.setpoint_hz))
-                log.info("vehicle %d: lag-aware UDE on the %s model (%s)", vid, opts.autopilot, model.source)
+                log.info("vehicle %d: lag-aware UDE on the %s model (%s)", vid, model_name, model.source)
             if meaning == THRUST_CLIMB_RATE:
                 self.fs.close_by_autopilot(XI_CHANNELS.index("z"))  # the autopilot flies the climb rate
             sysid = opts.target_system or cfgs.sitl.system_ids[opts.instance]

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from ground.config_file import ConfigError
 from ground.offboard_config import load_offboard
+from ground.offboard_gains import MODEL_NAMES
 from ground.runconfig import PORTS_HELP, load_run_configs, parse_ports
 from ycable.offboard.controller import OffboardError, VehicleController, VehicleOptions
 from ycable.offboard.runner import run_controllers
@@ -45,6 +46,13 @@ def build_parser(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "/dev/ttyACM0,921600, tcp:host:5760",
     )
     ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
+    ap.add_argument(
+        "--autopilot-model",
+        choices=MODEL_NAMES,
+        default=None,
+        help="offboard_gains.toml [model.NAME] the lag-aware UDE compares with (default: the --autopilot's; "
+        "px4_plant: PX4 flying our airframe inside the plant, as `ycable sitl --px4` starts it)",
+    )
     ap.add_argument(
         "--sysid",
         type=int,
@@ -125,7 +133,8 @@ def run(args: argparse.Namespace) -> int:
         for k, inst in enumerate(args.instance):
             opts = VehicleOptions(inst, args.vehicle[k], args.autopilot, args.arm or args.takeoff,
                                   args.gcs[k] if args.gcs else None, args.exit_at_end and inst == 0,
-                                  args.sysid[k] if args.sysid else None, takeoff=args.takeoff)  # fmt: skip
+                                  args.sysid[k] if args.sysid else None, takeoff=args.takeoff,
+                                  autopilot_model=args.autopilot_model)  # fmt: skip
             controllers.append(VehicleController(opts, cfgs, ocfg, out))
             log.info("vehicle %d: %s on %s, records in %s", inst + 1, args.autopilot, args.vehicle[k], out)
         return run_controllers(controllers, ocfg, args.speed)
