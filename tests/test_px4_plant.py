@@ -91,6 +91,7 @@ def test_a_process_that_dies_is_named_and_nothing_is_left(tmp_path: Path, victim
     """Killed (SIGKILL) 3 s into the mission: the launcher raises naming that process first, and stops every
     other process; no PX4 lock, no port is left behind."""
     handles: list[Px4Run] = []
+    done = threading.Event()  # the run is over: the killer must not fire into a later test's processes
 
     def killer(run: Px4Run) -> None:
         handles.append(run)
@@ -99,8 +100,10 @@ def test_a_process_that_dies_is_named_and_nothing_is_left(tmp_path: Path, victim
             log = run.out_dir / "offboard1.stderr.log"
             deadline = time.monotonic() + 180.0
             while time.monotonic() < deadline and "mission clock started" not in log.read_text(errors="replace"):
-                time.sleep(0.2)
-            time.sleep(3.0)
+                if done.wait(0.2):
+                    return
+            if done.wait(3.0):
+                return
             if victim == "px4_2":
                 os.killpg(run.px4[1][0].pid, signal.SIGKILL)
             else:
@@ -108,7 +111,10 @@ def test_a_process_that_dies_is_named_and_nothing_is_left(tmp_path: Path, victim
 
         threading.Thread(target=go, daemon=True).start()
 
-    with pytest.raises(SitlError) as err:
-        run_sitl_px4("scenario1", tmp_path, px4_dir(), duration_s=40.0, first_instance=FIRST, on_started=killer)
+    try:
+        with pytest.raises(SitlError) as err:
+            run_sitl_px4("scenario1", tmp_path, px4_dir(), duration_s=40.0, first_instance=FIRST, on_started=killer)
+    finally:
+        done.set()
     assert str(err.value).startswith(f"{victim} "), str(err.value)[:300]
     _nothing_left(handles[0])

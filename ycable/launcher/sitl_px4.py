@@ -70,6 +70,7 @@ from ycable.outputs.result import RunResult
 
 PX4_MODEL = "none_iris"  # PX4's airframe 10016: simulator_mavlink, quad X; our parameters on top
 HIL_BASE_PORT = 4560  # PX4 connects to 4560 + instance (px4-rc.mavlinksim): not movable
+PX4_LOCAL_BASE = 14580  # PX4's own end of instance N's offboard link (px4-rc.mavlink)
 READY_TIMEOUT_S = 120.0  # boot, the simulator connection, EKF2's GPS checks (wall clock; generous on a loaded host)
 START_MARGIN_S = 60.0  # arming, take-off, the switch to OFFBOARD (wall clock, before the mission)
 FRAMES = ("mocap", "gps")  # the plant as the lab's motion capture (one shared frame), or GPS only
@@ -161,7 +162,8 @@ def run_sitl_px4(
     sitl = cfgs.sitl
     zenoh = free_ports(2, sitl.hil_host)
     sitl = sitl.with_all_ports([HIL_BASE_PORT + k, HIL_BASE_PORT + k + 1, *zenoh, sitl.gcs_port,
-                                OFFBOARD_PORT_BASE + k, OFFBOARD_PORT_BASE + k + 1, 14580 + k, 14581 + k])  # fmt: skip
+                                OFFBOARD_PORT_BASE + k, OFFBOARD_PORT_BASE + k + 1, PX4_LOCAL_BASE + k,
+                                PX4_LOCAL_BASE + k + 1])  # fmt: skip
     sitl = _with_sysids(sitl, (k + 1, k + 2))
     out_dir.mkdir(parents=True, exist_ok=True)
     ports = ",".join(str(p) for p in sitl.all_ports())
@@ -177,46 +179,9 @@ def run_sitl_px4(
     try:
         run.children.append(spawn("plant", ycable_argv("plant", scenario, *plant_args, *common), out_dir))
         _await_listening(run, sitl)
-        conns = []
-        for i in (0, 1):
-            mav = mavutil.mavlink_connection(f"udpin:127.0.0.1:{OFFBOARD_PORT_BASE + k + i}",
-                                             source_system=GCS_SYSID, source_component=GCS_COMPID)  # fmt: skip
-            conns.append(mav)
-            folder = out_dir / f"px4_{i + 1}"
-            proc = start_px4(binary, k + i, folder, boot_env(PX4_MODEL, None, boot), folder / "px4.log")
-            run.px4.append((proc, k + i, folder / "px4.log"))
-        handles = [Px4Instance(k + i, k + i + 1, run.px4[i][0], out_dir / f"px4_{i + 1}", run.px4[i][2], conns[i])
-                   for i in (0, 1)]  # fmt: skip
-        t0 = time.monotonic()
-        try:
-            if origin_tick is not None:
-                _set_origins(run, handles, origin_tick)
-            for h in handles:
-                _ready_or_fail(run, h, t0, origin_tick)
-            for i, h in enumerate(handles):
-                bad = check_params(h, airframe)
-                if bad:
-                    raise SitlError(f"px4_{i + 1}: our airframe's parameters did not take: " + "; ".join(bad))
-            meta["ready_wall_s"] = [round(h.ready_s, 2) for h in handles]
-        finally:
-            for c in conns:
-                c.close()  # the controllers bind 14540 + instance
+        meta["ready_wall_s"] = _boot_px4(run, binary, boot, airframe, origin_tick)
         ocfg = offboard_config_for(out_dir, frame, cdir / "offboard.toml")
-        urls = [f"udpin:127.0.0.1:{OFFBOARD_PORT_BASE + k + i}" for i in (0, 1)]
-        extra = ["--duration", repr(duration_s)] if duration_s is not None else []
-        if config_dir is not None:
-            extra += ["--config-dir", str(config_dir)]
-        if px4_only:  # one ground-station script for both: PX4's own position control
-            argv = ycable_argv("px4-position", "--scenario", scenario, "--out", str(out_dir),
-                               "--vehicle", urls[0], "--vehicle", urls[1], "--sysid", str(k + 1),
-                               "--sysid", str(k + 2), *extra)  # fmt: skip
-            run.children.append(spawn("offboard1", argv, out_dir))
-        else:
-            for i in (0, 1):
-                argv = offboard_argv(i, ["--scenario", scenario, "--vehicle", urls[i], "--sysid", str(k + i + 1),
-                                         "--takeoff", "--offboard-config", str(ocfg), "--autopilot-model", "px4_plant",
-                                         *common], duration_s)  # fmt: skip
-                run.children.append(spawn(f"offboard{i + 1}", argv, out_dir))
+        _start_controllers(run, scenario, px4_only, ocfg, common, duration_s, config_dir)
         if on_started is not None:
             on_started(run)
         _watch(run, (mission_s + START_MARGIN_S) / speed + STOP_GRACE_S)
@@ -239,6 +204,65 @@ def run_sitl_px4(
     except (OSError, ValueError, KeyError) as exc:  # a truncated log (PX4 killed) must not lose the run
         result.summary["px4_ulogs"] = f"unreadable: {exc}"
     return result
+
+
+def _boot_px4(
+    run: Px4Run, binary: Path, boot: dict[str, float], airframe: dict[str, float], origin: OriginSetter | None
+) -> list[float]:
+    """Start both PX4 instances, set their EKF origins (motion capture), wait until both are ready and check
+    every airframe parameter against what each reports; returns each one's time to ready [s]."""
+    k, out_dir = run.first_instance, run.out_dir
+    conns = []
+    try:
+        for i in (0, 1):  # our end of the offboard link first: no HEARTBEAT missed
+            conns.append(mavutil.mavlink_connection(f"udpin:127.0.0.1:{OFFBOARD_PORT_BASE + k + i}",
+                                                    source_system=GCS_SYSID, source_component=GCS_COMPID))  # fmt: skip
+            folder = out_dir / f"px4_{i + 1}"
+            proc = start_px4(binary, k + i, folder, boot_env(PX4_MODEL, None, boot), folder / "px4.log")
+            run.px4.append((proc, k + i, folder / "px4.log"))
+        handles = [Px4Instance(k + i, k + i + 1, run.px4[i][0], out_dir / f"px4_{i + 1}", run.px4[i][2], conns[i])
+                   for i in (0, 1)]  # fmt: skip
+        t0 = time.monotonic()
+        if origin is not None:
+            _set_origins(run, handles, origin)
+        for h in handles:
+            _ready_or_fail(run, h, t0, origin)
+        for i, h in enumerate(handles):
+            bad = check_params(h, airframe)
+            if bad:
+                raise SitlError(f"px4_{i + 1}: our airframe's parameters did not take: " + "; ".join(bad))
+        return [round(h.ready_s, 2) for h in handles]
+    finally:
+        for c in conns:
+            c.close()  # the controllers bind 14540 + instance
+
+
+def _start_controllers(
+    run: Px4Run,
+    scenario: str,
+    px4_only: bool,
+    ocfg: Path,
+    common: list[str],
+    duration_s: float | None,
+    config_dir: Path | None,
+) -> None:
+    """The two ``ycable offboard --takeoff`` controllers, or (``px4_only``) the one ``ycable px4-position``."""
+    k = run.first_instance
+    urls = [f"udpin:127.0.0.1:{OFFBOARD_PORT_BASE + k + i}" for i in (0, 1)]
+    if px4_only:  # one ground-station script for both: PX4's own position control
+        extra = ["--duration", repr(duration_s)] if duration_s is not None else []
+        if config_dir is not None:
+            extra += ["--config-dir", str(config_dir)]
+        argv = ycable_argv("px4-position", "--scenario", scenario, "--out", str(run.out_dir),
+                           "--vehicle", urls[0], "--vehicle", urls[1], "--sysid", str(k + 1),
+                           "--sysid", str(k + 2), *extra)  # fmt: skip
+        run.children.append(spawn("offboard1", argv, run.out_dir))
+        return
+    for i in (0, 1):
+        argv = offboard_argv(i, ["--scenario", scenario, "--vehicle", urls[i], "--sysid", str(k + i + 1),
+                                 "--takeoff", "--offboard-config", str(ocfg), "--autopilot-model", "px4_plant",
+                                 *common], duration_s)  # fmt: skip
+        run.children.append(spawn(f"offboard{i + 1}", argv, run.out_dir))
 
 
 def _with_sysids(sitl: SitlConfig, ids: tuple[int, int]) -> SitlConfig:
