@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from ground.config import VehicleParams
+from ground.kinematics import rot_body_to_ned
 from ground.log_rows import TRUTH_SIZE
 from sim_plant import dynamics as dyn
 
@@ -91,6 +92,7 @@ class Plant:
             self.y[o : o + 4] = hover_w
             self.w_cmd[4 * i : 4 * i + 4] = hover_w
         self._scratch = np.zeros((3, 3))
+        self._rot = np.zeros((3, 3))
         self.hover_command = hover_w / vehicle.rotor.max_speed_rad_s
         self._refresh()
 
@@ -123,6 +125,13 @@ class Plant:
         bits = int(self.prm[dyn.P_FIX_QUADS] + 0.5) & ~(1 << i)
         self.prm[dyn.P_FIX_QUADS] = float(bits)
         self._refresh()
+
+    def lifts_off(self, i: int) -> bool:
+        """Whether held vehicle i's stand would let it go now: the upward part of its rotor thrust exceeds its
+        weight plus the cable's pull down on it (a stand pushes and never pulls, as the ground would)."""
+        rot_body_to_ned(*self.euler(i), self._rot)
+        up = self.rotor_thrust_n(i) * self._rot[2, 2]  # the thrust is along -z_B: its upward part
+        return up > self.vehicle.mass_kg * self.vehicle.gravity_m_s2 + float(self.cable_force_ned(i)[2])
 
     def rotor_thrust_n(self, i: int) -> float:
         """Vehicle i's total rotor thrust now [N] (k_f w^2 summed over its rotors)."""

@@ -58,7 +58,8 @@ from mavlink_bridge.vision_odometry import odometry_fields
 from sim_plant.plant import PlantFault
 from sim_plant.px4_sensors import Px4Sensors, steps_per_sample
 from sim_plant.server import LockstepError, PlantServer, VehicleLink
-from sim_plant.vehicle_mode import LATE_WARN_S, ROWS_CHUNK
+from sim_plant.vehicle_mode import ROWS_CHUNK
+from sim_plant.wall_clock import Lateness
 
 log = logging.getLogger("sim_plant")
 
@@ -116,9 +117,7 @@ class Px4PlantServer(PlantServer):
         self.px4_links = [Px4Link(Px4Sensors(px4, i, dt_s)) for i in (0, 1)]
         self.truth_every = steps_per_sample(px4.truth_rate_hz, dt_s)
         self.stand_left_s: list[float | None] = [None, None]
-        self.max_behind_wall_s = 0.0  # worst lateness against the wall clock (a stalled host shows here)
-        self.late_events = 0
-        self._late = False
+        self.lateness = Lateness()
         self.lockstep_s: float | None = None
         self._hook = sitl.release_hook_vehicle - 1
         self._acc_ned = np.zeros(3)
@@ -224,16 +223,10 @@ class Px4PlantServer(PlantServer):
 
     # -- the run -----------------------------------------------------------------------------------
     def _stand(self) -> None:
-        """Each vehicle leaves its stand once armed and its thrust lifts it: the upward part of its rotor thrust
-        exceeds its weight plus the cable's downward pull on it (the stand pushes, never pulls)."""
+        """Each vehicle leaves its stand once armed and its thrust lifts it (``Plant.lifts_off``)."""
         p = self.plant
         for i in (0, 1):
-            if not p.held(i) or not self.px4_links[i].armed:
-                continue
-            rot_body_to_ned(*p.euler(i), self._rot)
-            up = p.rotor_thrust_n(i) * self._rot[2, 2]  # thrust is along -z_B: its upward part
-            load = p.vehicle.mass_kg * p.vehicle.gravity_m_s2 + float(p.cable_force_ned(i)[2])
-            if up > load:
+            if p.held(i) and self.px4_links[i].armed and p.lifts_off(i):
                 p.leave_stand(i)
                 self.stand_left_s[i] = p.t_s
                 log.info("vehicle %d lifts off its stand at t = %.3f s", i + 1, p.t_s)
@@ -274,16 +267,8 @@ class Px4PlantServer(PlantServer):
         """Lockstep with every instance that has answered once, then wait for the wall clock (times speed)."""
         t_us = self._clock_us()
         booting = [lk for lk in self.links if not lk.lost and not self.px4_links[lk.index].answered_once]
-        behind = time.perf_counter() - (wall0 + self.plant.t_s / self.speed)
-        if behind > self.max_behind_wall_s:
-            self.max_behind_wall_s = behind
-        if behind > LATE_WARN_S and not self._late:
-            self._late = True
-            self.late_events += 1
-            log.warning("plant %.2f s behind the wall clock at t = %.2f s (the host cannot keep PX4 in real time)",
-                        behind, self.plant.t_s)  # fmt: skip
+        self.lateness.update(time.perf_counter() - (wall0 + self.plant.t_s / self.speed), self.plant.t_s)
         while (delay := wall0 + self.plant.t_s / self.speed - time.perf_counter()) > 0:
-            self._late = False
             self._service(delay)
         deadline = time.monotonic() + self.sitl.lockstep_timeout_s
         while True:
@@ -308,8 +293,8 @@ class Px4PlantServer(PlantServer):
             "steps": steps,
             "sim_time_s": p.t_s,
             "lockstep_from_s": self.lockstep_s,
-            "max_behind_wall_s": self.max_behind_wall_s,
-            "late_events": self.late_events,
+            "max_behind_wall_s": self.lateness.max_behind_s,
+            "late_events": self.lateness.events,
             "stand_left_s": self.stand_left_s,
             "tension_min_n": p.min_tension_n if math.isfinite(p.min_tension_n) else None,
             "slack_events": p.slack_events,

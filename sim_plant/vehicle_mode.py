@@ -33,6 +33,7 @@ from ground.sitl_config import SitlConfig
 from sim_plant.arducopter_vehicle import ArduCopterVehicle
 from sim_plant.plant import Plant, PlantFault
 from sim_plant.px4_vehicle import Px4Vehicle
+from sim_plant.wall_clock import Lateness
 
 log = logging.getLogger("sim_plant")
 
@@ -47,7 +48,6 @@ class ArduPilotParams:
 
 
 ROWS_CHUNK = 4096  # log rows are allocated in chunks: the run's length is not known in advance
-LATE_WARN_S = 0.5  # a loop this far behind the wall clock is reported once per occurrence
 
 
 class VehicleModeServer:
@@ -104,9 +104,8 @@ class VehicleModeServer:
         self.fault: str | None = None
         self.t_boot_s = 0.0
         self.physics_start_s: float | None = None
-        self.late_events = 0
+        self.lateness = Lateness()
         self.release_t_s: float | None = None  # boot time the hook opened
-        self.max_behind_wall_s = 0.0  # worst lateness against the wall clock (a stalled host shows here)
 
     def _release(self, index: int) -> None:
         """The hook vehicle's gripper output: open the Y cable's release hook (between two steps)."""
@@ -123,7 +122,6 @@ class VehicleModeServer:
         n_rows = 0
         wall0 = time.perf_counter()
         k = 0
-        late = False
         try:
             while self.max_duration_s is None or self.t_boot_s < self.max_duration_s:
                 t = self.t_boot_s
@@ -150,15 +148,9 @@ class VehicleModeServer:
                 k += 1
                 self.t_boot_s = k * self.dt_s
                 delay = wall0 + self.t_boot_s / self.speed - time.perf_counter()
+                self.lateness.update(-delay, self.t_boot_s)
                 if delay > 0:
                     time.sleep(delay)
-                    late = False
-                    continue
-                self.max_behind_wall_s = max(self.max_behind_wall_s, -delay)
-                if -delay > LATE_WARN_S and not late:
-                    late = True
-                    self.late_events += 1
-                    log.warning("plant loop %.2f s behind the wall clock at t=%.2f s", -delay, self.t_boot_s)
         finally:
             stats = self._finish(rows[:n_rows], time.perf_counter() - wall0)
         return stats
@@ -176,8 +168,8 @@ class VehicleModeServer:
             "slack_time_s": p.slack_time_s,
             "plant_hz": 1.0 / p.dt_s,
             "plant_fault": self.fault,
-            "late_events": self.late_events,
-            "max_behind_wall_s": self.max_behind_wall_s,
+            "late_events": self.lateness.events,
+            "max_behind_wall_s": self.lateness.max_behind_s,
             "payload_released_s": self.release_t_s,
             "vehicles": [{"sysid": v.sysid, "mode": v.mode_name, "armed": v.armed, **v.stats} for v in self.vehicles],
         }

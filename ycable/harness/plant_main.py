@@ -5,8 +5,11 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
+from ground.ardupilot_sim_config import load_ardupilot_sim
 from ground.config_file import ConfigError
 from ground.mocap_config import load_mocap
 from ground.offboard_config import load_offboard
@@ -15,6 +18,7 @@ from ground.runconfig import PORTS_HELP, RunConfigs, load_run_configs, parse_por
 from ground.sim_estimate_config import load_sim_estimate
 from ground.sitl_config import SitlConfig
 from sim_plant.arducopter_vehicle import GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST
+from sim_plant.ardupilot_server import ArduPilotJsonServer, JsonLockstepError
 from sim_plant.px4_server import Px4PlantServer
 from sim_plant.server import LockstepError, PlantServer
 from sim_plant.vehicle_mode import ArduPilotParams, VehicleModeServer
@@ -41,6 +45,15 @@ def build_parser(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
         action="store_true",
         help="be PX4 SITL's simulator: two PX4 instances (PX4_SIM_MODEL=none_iris) connect on the HIL ports "
         "(tcp 4560+N) and fly the plant in lockstep (configs/px4_sim.toml); runs until stopped or --duration",
+    )
+    ap.add_argument(
+        "--ardupilot-sim",
+        type=int,
+        nargs=2,
+        default=None,
+        metavar=("N1", "N2"),
+        help="be the JSON physics of ArduCopter SITL instances N1 and N2 (`arducopter --model JSON -I N`: UDP "
+        "9002+10N, configs/ardupilot_sim.toml); runs until stopped or --duration",
     )
     ap.add_argument(
         "--px4-frame",
@@ -92,6 +105,8 @@ def run(args: argparse.Namespace) -> int:
         return _run_vehicle_mode(args, cfg, sitl)
     if args.px4_sim:
         return _run_px4_sim(args, cfg, sitl)
+    if args.ardupilot_sim is not None:
+        return _run_ardupilot_sim(args, cfg, sitl)
     server = PlantServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, args.realtime, args.speed)
     try:
         stats = server.run()
@@ -105,50 +120,61 @@ def run(args: argparse.Namespace) -> int:
     return 4 if stats["plant_fault"] else 0
 
 
-def _run_px4_sim(args: argparse.Namespace, cfg: RunConfigs, sitl: SitlConfig) -> int:
+def _config(args: argparse.Namespace, name: str) -> Path | None:
+    return (args.config_dir / name) if args.config_dir else None
+
+
+def _serve_until_stopped(make: Callable[[], Any], lockstep_errors: tuple[type[Exception], ...]) -> int:
+    """Build a server (a config or socket error: exit 2), run it until Ctrl-C / SIGTERM (how these runs end;
+    the rows and stats are written either way: exit 0), a lockstep timeout (3) or a plant fault (4)."""
     try:
-        px4 = load_px4_sim((args.config_dir / "px4_sim.toml") if args.config_dir else None)
-        mocap = None
-        if args.px4_frame == "mocap":
-            mocap = load_mocap((args.config_dir / "mocap.toml") if args.config_dir else None)
-        server = Px4PlantServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, px4, args.duration, args.speed,
-                                mocap)  # fmt: skip
+        server = make()
     except (ConfigError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
         stats = server.run()
-    except LockstepError as exc:
+    except lockstep_errors as exc:
         logging.getLogger("sim_plant").error("%s", exc)
         return 3
     except KeyboardInterrupt:
-        return 0  # Ctrl-C / SIGTERM is how a PX4 run ends; rows and stats are written
+        return 0
     finally:
         server.close()
     return 4 if stats["plant_fault"] else 0
+
+
+def _run_px4_sim(args: argparse.Namespace, cfg: RunConfigs, sitl: SitlConfig) -> int:
+    def make() -> Px4PlantServer:
+        px4 = load_px4_sim(_config(args, "px4_sim.toml"))
+        mocap = load_mocap(_config(args, "mocap.toml")) if args.px4_frame == "mocap" else None
+        return Px4PlantServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, px4, args.duration, args.speed,
+                              mocap)  # fmt: skip
+
+    return _serve_until_stopped(make, (LockstepError,))
+
+
+def _run_ardupilot_sim(args: argparse.Namespace, cfg: RunConfigs, sitl: SitlConfig) -> int:
+    def make() -> ArduPilotJsonServer:
+        ap_cfg = load_ardupilot_sim(_config(args, "ardupilot_sim.toml"))
+        return ArduPilotJsonServer(cfg.scenario, cfg.vehicle, ap_cfg, tuple(args.ardupilot_sim), args.out,
+                                   sitl.hil_host, sitl.release_hook_vehicle, args.speed, args.duration)  # fmt: skip
+
+    return _serve_until_stopped(make, (JsonLockstepError,))
 
 
 def _run_vehicle_mode(args: argparse.Namespace, cfg: RunConfigs, sitl: SitlConfig) -> int:
-
-    try:
+    def make() -> VehicleModeServer:
         ardupilot = None
         if args.autopilot == "ardupilot":  # the vehicles' parameters, as the offboard controllers expect them
-            o = load_offboard((args.config_dir / "offboard.toml") if args.config_dir else None)
+            o = load_offboard(_config(args, "offboard.toml"))
             guid = GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST if o.ardupilot_thrust_meaning == "thrust" else 0
             ardupilot = ArduPilotParams(guid, o.climb_rate_up_m_s, o.climb_rate_down_m_s)
-        estimate = load_sim_estimate((args.config_dir / "sim_estimate.toml") if args.config_dir else None)
+        estimate = load_sim_estimate(_config(args, "sim_estimate.toml"))
         if args.exact_estimate:
             estimate = estimate.exact()
-        server = VehicleModeServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, speed=args.speed,
-                                   com_of_loss_t_s=args.com_of_loss_t, max_duration_s=args.duration,
-                                   ardupilot=ardupilot, estimate=estimate)  # fmt: skip
-    except (ConfigError, OSError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        stats = server.run()
-    except KeyboardInterrupt:
-        return 0  # Ctrl-C is how a vehicle-mode run ends; rows and stats are written
-    finally:
-        server.close()
-    return 4 if stats["plant_fault"] else 0
+        return VehicleModeServer(cfg.scenario, cfg.vehicle, cfg.gains, sitl, args.out, speed=args.speed,
+                                 com_of_loss_t_s=args.com_of_loss_t, max_duration_s=args.duration,
+                                 ardupilot=ardupilot, estimate=estimate)  # fmt: skip
+
+    return _serve_until_stopped(make, ())

@@ -115,6 +115,17 @@ def stop_all(children: list[Child]) -> None:
         c.returncode = c.proc.returncode
 
 
+def interrupt(c: Child, timeout_s: float) -> None:
+    """Ctrl-C one process (its clean exit: hand back, write records); SIGTERM/SIGKILL if it hangs."""
+    if c.proc.poll() is None:
+        c.proc.send_signal(signal.SIGINT)
+        try:
+            c.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            stop_all([c])
+    c.returncode = c.proc.returncode
+
+
 def ycable_argv(*args: str) -> list[str]:
     """The command line of ``ycable ARGS`` run by this interpreter (``python -m ycable``)."""
     return [sys.executable, "-m", "ycable", *args]

@@ -13,8 +13,6 @@ the plant. Wall-clock paced (``speed`` times real time), so not bit-for-bit repe
 
 from __future__ import annotations
 
-import signal
-import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -23,9 +21,9 @@ from ground.runconfig import load_run_configs
 from ycable.launcher.children import (
     FAIL_GRACE_S,
     STOP_GRACE_S,
-    Child,
     SitlError,
     free_ports,
+    interrupt,
     offboard_argv,
     spawn,
     stop_all,
@@ -84,17 +82,6 @@ def run_sitl_offboard(
     return offboard_result(out_dir, cfgs, time.perf_counter() - wall0)
 
 
-def _interrupt(c: Child, timeout_s: float) -> None:
-    """Ctrl-C one process (its clean exit: hand back, write records); SIGTERM/SIGKILL if it hangs."""
-    if c.proc.poll() is None:
-        c.proc.send_signal(signal.SIGINT)
-        try:
-            c.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            stop_all([c])
-    c.returncode = c.proc.returncode
-
-
 def _watch(run: SitlRun, mission_wall_s: float) -> None:
     """Wait for vehicle 1 to fly its mission and exit, then stop vehicle 2 and the plant cleanly."""
     plant, v1, v2 = (run.child(n) for n in ("plant", "offboard1", "offboard2"))
@@ -110,8 +97,8 @@ def _watch(run: SitlRun, mission_wall_s: float) -> None:
             raise SitlError(f"offboard1 did not finish the mission in {mission_wall_s:.0f} s:\n{v1.tail()}")
         time.sleep(0.05)
     v1.returncode = v1.proc.returncode
-    _interrupt(v2, 15.0)
-    _interrupt(plant, 10.0)
+    interrupt(v2, 15.0)
+    interrupt(plant, 10.0)
     for c in (v1, v2, plant):
         if c.returncode != 0:
             raise SitlError(f"{c.name} failed (exit code {c.returncode}); its last stderr lines:\n{c.tail()}")

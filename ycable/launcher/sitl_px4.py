@@ -24,7 +24,6 @@ import json
 import math
 import re
 import shutil
-import signal
 import socket
 import subprocess
 import time
@@ -46,6 +45,7 @@ from ycable.launcher.children import (
     Child,
     SitlError,
     free_ports,
+    interrupt,
     offboard_argv,
     port_free,
     spawn,
@@ -389,26 +389,16 @@ def _mission_flown(out: Path, px4_only: bool) -> None:
     raise SitlError(f"the mission was not flown to its end: {why}{host}; the records are in {out}")
 
 
-def _interrupt(c: Child, timeout_s: float) -> None:
-    if c.proc.poll() is None:
-        c.proc.send_signal(signal.SIGINT)
-        try:
-            c.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            stop_all([c])
-    c.returncode = c.proc.returncode
-
-
 def _stop(run: Px4Run) -> None:
     """Controllers (Ctrl-C: their clean exit), PX4 (process groups), the plant (Ctrl-C: rows and stats)."""
     for c in run.children:
         if c.name.startswith("offboard"):
-            _interrupt(c, 15.0)
+            interrupt(c, 15.0)
     for proc, inst, _log in run.px4:
         stop_instance(proc, inst)
     for c in run.children:
         if c.name == "plant":
-            _interrupt(c, 10.0)
+            interrupt(c, 10.0)
     stop_all(run.children)
     _collect_ulogs(run)
 
