@@ -53,9 +53,7 @@ def servo_packet(frame_rate_hz: int, frame_count: int, pwm_us: Sequence[int]) ->
     n = len(pwm_us)
     if n not in (16, 32):
         raise ValueError(f"16 or 32 channels, got {n}")
-    return HEADER.pack(MAGIC_16 if n == 16 else MAGIC_32, frame_rate_hz, frame_count) + struct.pack(
-        f"<{n}H", *pwm_us
-    )
+    return HEADER.pack(MAGIC_16 if n == 16 else MAGIC_32, frame_rate_hz, frame_count) + struct.pack(f"<{n}H", *pwm_us)
 
 
 def _vec(values: Sequence[float]) -> str:

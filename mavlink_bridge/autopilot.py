@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink
 
 from mavlink_bridge.modes import (
+    COPTER_GUIDED,
     COPTER_GUIDED_NOGPS,
     PX4_AUTO_SUB_MODE_LOITER,
     PX4_MAIN_MODE_AUTO,
@@ -53,6 +54,12 @@ class Dialect:
         if self.name == "px4":
             return CUSTOM_MODE_ENABLED, float(PX4_MAIN_MODE_OFFBOARD), 0.0
         return CUSTOM_MODE_ENABLED, float(COPTER_GUIDED_NOGPS), 0.0
+
+    def guided_params(self) -> tuple[float, float, float]:
+        """DO_SET_MODE param1..3 of ArduCopter's GUIDED (where it arms for a take-off and flies position targets)."""
+        if self.name != "ardupilot":
+            raise ValueError("GUIDED is ArduCopter's mode")
+        return CUSTOM_MODE_ENABLED, float(COPTER_GUIDED), 0.0
 
     def hold_params(self) -> tuple[float, float, float]:
         """DO_SET_MODE param1..3 of the autopilot's own position hold."""

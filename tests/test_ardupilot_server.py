@@ -26,7 +26,8 @@ from ycable.launcher.children import free_ports
 
 pytestmark = pytest.mark.network  # UDP on loopback in the test process
 
-Policy = Callable[[int, int], "list[int] | None"]  # (vehicle index, frame) -> 16 PWM, or None: stop sending
+Policy = Callable[[int, int], "list[int] | None"]
+DT = 1.0 / ArduPilotSimConfig().rate_hz  # one JSON step  # (vehicle index, frame) -> 16 PWM, or None: stop sending
 
 
 @dataclass
@@ -112,13 +113,13 @@ def pwm(motors: int, gripper: int = 1500) -> list[int]:
 
 
 def test_each_servo_packet_is_answered_with_the_state_one_step_later(tmp_path: Path) -> None:
-    """A JSON line per packet, its timestamp advancing by exactly 1 ms (1000 Hz); on the stand: at rest at the
+    """A JSON line per packet, its timestamp advancing by exactly one step (DT); on the stand: at rest at the
     vehicle's own home (position zero horizontally, 1 m up), the accelerometer reading -g on body z, level."""
     stats, fakes, _, err = fly(tmp_path, lambda i, k: pwm(1000), 0.2)
     assert err is None
     for f in fakes:
         ts = np.array([a["timestamp"] for a in f.answers])
-        assert len(ts) >= 199 and np.allclose(np.diff(ts), 0.001, atol=1e-12) and ts[0] == pytest.approx(0.001)
+        assert len(ts) == round(0.2 / DT) and np.allclose(np.diff(ts), DT, atol=1e-12) and ts[0] == pytest.approx(DT)
         last = f.answers[-1]
         assert last["position"] == [0.0, 0.0, -1.0] and last["velocity"] == [0.0, 0.0, 0.0]
         assert last["imu"]["accel_body"] == pytest.approx([0.0, 0.0, -9.8])  # type: ignore[index]
@@ -131,18 +132,18 @@ def test_a_silent_instance_stops_simulated_time(tmp_path: Path) -> None:
     the timeout names vehicle 2."""
     _, fakes, _, err = fly(tmp_path, lambda i, k: None if (i == 1 and k >= 50) else pwm(1000), 5.0, 0.5)
     assert isinstance(err, JsonLockstepError) and "[2]" in str(err)
-    assert max(a["timestamp"] for a in fakes[0].answers) == pytest.approx(0.050)
+    assert max(a["timestamp"] for a in fakes[0].answers) == pytest.approx(50 * DT)
 
 
 def test_a_resent_frame_is_answered_but_not_stepped_twice(tmp_path: Path) -> None:
     """ArduPilot re-sends a frame whose answer it did not get (UDP loses datagrams), with the same frame_count:
-    the plant sends the same answer again without stepping time for it (the answers the fake kept stay 1 ms
+    the plant sends the same answer again without stepping time for it (the answers the fake kept stay one step
     apart, the re-sent one equals the lost one), and counts it."""
     stats, fakes, _, err = fly(tmp_path, lambda i, k: pwm(1000), 0.1, resend_frame=10)
     assert err is None
     assert stats["vehicles"][0]["resent"] == 1 and stats["vehicles"][1]["resent"] == 0  # type: ignore[index]
     ts = np.array([a["timestamp"] for a in fakes[0].answers])
-    assert np.allclose(np.diff(ts), 0.001, atol=1e-12)
+    assert np.allclose(np.diff(ts), DT, atol=1e-12)
     assert fakes[0].lost == fakes[0].answers[10]
 
 
@@ -163,7 +164,7 @@ def test_motors_lift_a_vehicle_off_its_stand_and_the_gripper_servo_opens_the_hoo
     assert left[0] is not None and left[1] is None  # type: ignore[index]
     assert fakes[0].answers[-1]["position"][2] < -1.0  # type: ignore[index]
     assert fakes[1].answers[-1]["position"] == [0.0, 0.0, -1.0]
-    assert server.plant.released and stats["payload_released_s"] == pytest.approx(0.100)
+    assert server.plant.released and stats["payload_released_s"] == pytest.approx(100 * DT)
 
 
 def test_datagrams_that_are_no_servo_packet_are_counted_and_ignored(tmp_path: Path) -> None:

@@ -193,7 +193,9 @@ def human_summary(summary: dict[str, Any], paths: dict[str, Any], n_samples: int
     )
     if "corridor_clearance_min_m" in s:
         lines.append(f"  corridor clearance min [m]: {fmt(s['corridor_clearance_min_m'])}")
-    lines.append(f"  all values finite: {'yes' if s.get('all_finite', True) else 'NO'}")
+    absent = s.get("absent_columns") or []
+    note = f" ({len(absent)} columns this harness does not have: {', '.join(absent[:3])}...)" if absent else ""
+    lines.append(f"  all values finite: {'yes' if s.get('all_finite', True) else 'NO'}{note}")
     out_dir = Path(paths["out_dir"])
     lines.append(f"outputs in {out_dir}/")
     lines.append(f"  {Path(paths['timeseries']).name} ({n_samples} samples x {n_columns} columns)")

@@ -24,8 +24,11 @@ def register_flightstack(sub: Any) -> None:
 
 
 def register_px4_position(sub: Any) -> None:
-    p = sub.add_parser("px4-position", help="the baseline: two PX4 vehicles fly their references with PX4's own "
-                       "position control (OFFBOARD position setpoints), no cooperative controller")  # fmt: skip
+    help_ = (
+        "the baseline: two PX4 (or ArduCopter) vehicles fly their references with the autopilot's own "
+        "position control (position setpoints), no cooperative controller"
+    )
+    p = sub.add_parser("px4-position", help=help_)
     position_baseline.build_parser(p)
     p.set_defaults(func=position_baseline.run)
 

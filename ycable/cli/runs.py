@@ -20,9 +20,11 @@ from ycable.cli.common import (
     user_input,
 )
 from ycable.cli.sim import report_run
+from ycable.launcher.ardupilot_process import ARDUPILOT_DIR_ENV, arducopter_binary
 from ycable.launcher.children import SitlError
 from ycable.launcher.px4_process import PX4_DIR_ENV, px4_binary
 from ycable.launcher.sitl import run_sitl
+from ycable.launcher.sitl_ardupilot import run_sitl_ardupilot
 from ycable.launcher.sitl_offboard import run_sitl_offboard
 from ycable.launcher.sitl_px4 import run_sitl_px4
 from ycable.outputs import run_folder as output
@@ -86,6 +88,8 @@ def cmd_sitl(args: argparse.Namespace) -> int:
             raise ValueError("--autopilot needs --offboard")
         if args.offboard and (args.realtime or args.no_ude or args.epsilon is not None):
             raise ValueError("--offboard is real time with the configured gains: no --realtime, --no-ude, --epsilon")
+    if args.ardupilot is not None or args.ardupilot_only:
+        return _sitl_ardupilot(args, setup)
     if args.px4 is not None or args.px4_only:
         return _sitl_px4(args, setup)
     if args.offboard:
@@ -176,6 +180,35 @@ def _sitl_px4(args: argparse.Namespace, setup: Setup) -> int:
     return EXIT_OK
 
 
+def _sitl_ardupilot(args: argparse.Namespace, setup: Setup) -> int:
+    with user_input():
+        root = args.ardupilot or os.environ.get(ARDUPILOT_DIR_ENV, "")
+        if not root:
+            raise ValueError(f"--ardupilot needs an ArduPilot checkout (or set {ARDUPILOT_DIR_ENV}) built with "
+                             "`./waf configure --board sitl && ./waf copter`")  # fmt: skip
+        try:
+            arducopter_binary(Path(root))
+        except FileNotFoundError as exc:
+            raise ValueError(str(exc)) from None
+        if not args.ardupilot_only:
+            raise ValueError("--ardupilot flies only the --ardupilot-only baseline so far: ycable offboard on "
+                             "ArduCopter in the plant is not done yet (issue 15)")  # fmt: skip
+    out_dir = prepare_out_dir(args.out, f"{setup.scenario.name}-ardupilot-only")
+    eprint(f"sitl {setup.scenario.name} --ardupilot: plant as ArduPilot's JSON physics + 2 x ArduCopter {root}, "
+           f"ArduCopter's own position control; run folder {out_dir}")  # fmt: skip
+    try:
+        result = run_sitl_ardupilot(args.scenario, out_dir, Path(root), duration_s=args.duration,
+                                    config_dir=Path(args.config_dir) if args.config_dir else None,
+                                    speed=args.speed or 1.0)  # fmt: skip
+    except SitlError as exc:
+        eprint(f"error: {exc}")
+        return EXIT_RUNTIME_ERROR
+    report_run(result, out_dir, args, setup)
+    if not args.json:
+        print("  dataflash logs: " + ", ".join(result.summary.get("dataflash_logs", [])))
+    return EXIT_OK
+
+
 def register_sitl(sub: Any) -> None:
     p = sub.add_parser("sitl", help="run a scenario as SITL: plant and two flight-stack processes (lockstep)")
     add_run_options(p)
@@ -207,6 +240,13 @@ def register_sitl(sub: Any) -> None:
                    help="with --px4: the plant is also the lab's motion capture and both EKFs fuse it "
                    "(configs/mocap.toml; one shared frame), or the vehicles navigate on their simulated "
                    "GPS")  # fmt: skip
+    p.add_argument("--ardupilot", nargs="?", const="", default=None, metavar="ARDUPILOT_DIR",
+                   help="real ArduCopter SITL inside the plant (its JSON physics); ARDUPILOT_DIR is an ArduPilot "
+                   f"checkout built with `./waf copter` (default: ${ARDUPILOT_DIR_ENV}); with "
+                   "--ardupilot-only")  # fmt: skip
+    p.add_argument("--ardupilot-only", action="store_true",
+                   help="with --ardupilot: each ArduCopter flies its reference with its own position control "
+                   "(GUIDED), the baseline")  # fmt: skip
     p.add_argument("--px4-instance", type=int, default=None, metavar="K",
                    help="with --px4: PX4 instances K and K+1 (system ids K+1, K+2; default: the first free pair "
                    "from 0)")  # fmt: skip

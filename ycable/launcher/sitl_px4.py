@@ -87,6 +87,9 @@ class Px4Run:
     first_instance: int
     children: list[Child] = field(default_factory=list)
     px4: list[tuple[subprocess.Popen[bytes], int, Path]] = field(default_factory=list)  # process, instance, log
+    label: str = "px4"  # the autopilots' folder and report prefix: px4_1, px4_2 (ArduPilot: ardupilot_N)
+    kind: str = "PX4"
+    stop_autopilot: Callable[[subprocess.Popen[bytes], int], object] = stop_instance
 
     def child(self, name: str) -> Child:
         return next(c for c in self.children if c.name == name)
@@ -340,7 +343,8 @@ def _exited(run: Px4Run) -> list[str]:
     out = []
     for i, (proc, inst, log) in enumerate(run.px4):
         if proc.poll() is not None:
-            out.append(f"px4_{i + 1} (PX4 instance {inst}) exited (code {proc.returncode}); its last log lines:\n"
+            out.append(f"{run.label}_{i + 1} ({run.kind} instance {inst}) exited (code {proc.returncode}); "
+                       "its last log lines:\n"
                        f"{_px4_tail(log)}")  # fmt: skip
     for name in ("plant", "offboard1", "offboard2"):
         c = next((c for c in run.children if c.name == name), None)
@@ -395,7 +399,7 @@ def _stop(run: Px4Run) -> None:
         if c.name.startswith("offboard"):
             interrupt(c, 15.0)
     for proc, inst, _log in run.px4:
-        stop_instance(proc, inst)
+        run.stop_autopilot(proc, inst)
     for c in run.children:
         if c.name == "plant":
             interrupt(c, 10.0)

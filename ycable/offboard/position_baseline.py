@@ -1,13 +1,16 @@
-"""``ycable px4-position``: the baseline a PX4 user tries first -- each vehicle flies its reference with PX4's own
-position control, no cooperative controller.
+"""``ycable px4-position``: the baseline a PX4 (or ArduPilot) user tries first -- each vehicle flies its reference
+with the autopilot's own position control, no cooperative controller.
 
-One process for both vehicles (a ground-station script): it arms both, takes both off with PX4's own
-take-off (MAV_CMD_NAV_TAKEOFF to ``[mode] takeoff_height_m`` above home), anchors the scenario's reference
-at vehicle 1's position (as ``ycable offboard`` does when it engages), switches both to OFFBOARD and
-streams SET_POSITION_TARGET_LOCAL_NED at ``RATE_HZ``: vehicle 1 the reference (position, velocity,
-acceleration feed-forward, yaw), vehicle 2 the reference plus the formation offset of (31)-(33)
-(``flightstack.laws.formation_offset``, 0 L sin psi, -L cos psi). The two local frames must be one (the
-motion-capture frame). After the mission both are handed back to AUTO.LOITER.
+One process for both vehicles (a ground-station script): it arms both, takes both off with the autopilot's
+own take-off (MAV_CMD_NAV_TAKEOFF to ``[mode] takeoff_height_m`` above home; ArduCopter in GUIDED), anchors
+the scenario's reference at vehicle 1's position (as ``ycable offboard`` does when it engages), switches
+both to OFFBOARD (PX4; ArduCopter stays in GUIDED) and streams SET_POSITION_TARGET_LOCAL_NED at
+``RATE_HZ``: vehicle 1 the reference (position, velocity, acceleration feed-forward, yaw), vehicle 2 the
+reference plus the formation offset of (31)-(33) (``flightstack.laws.formation_offset``, 0 L sin psi,
+-L cos psi). Each target is in its vehicle's own local frame: vehicle 2's is shifted by where its EKF
+origin lies in vehicle 1's (from both GPS_GLOBAL_ORIGIN; zero when they are one, as under motion capture).
+After the mission both are handed back to a hold that needs no pilot: PX4's AUTO.LOITER, ArduCopter's BRAKE
+(its LOITER follows the throttle stick, and without one it descends).
 
 It leaves the same records as ``ycable offboard`` (``offboard<N>_rows.npy`` in the recorder's layout,
 with NaN where there is no attitude setpoint or UDE, ``offboard<N>_stats.json``, one .tlog per vehicle),
@@ -32,9 +35,11 @@ from flightstack import laws
 from flightstack.offboard_supervisor import Phase
 from flightstack.trajectory import Trajectory
 from ground.config_file import ConfigError
+from ground.geodesy import ned_from_geodetic
 from ground.offboard_config import load_offboard
 from ground.runconfig import load_run_configs
 from mavlink_bridge import autopilot as ap
+from mavlink_bridge.modes import COPTER_BRAKE, COPTER_GUIDED
 from mavlink_bridge.tlog import TlogWriter
 from ycable.offboard.recorder import PHASES, ROW, WIDTH, rows_path, stats_path
 from ycable.process import install_stop_handlers
@@ -54,14 +59,15 @@ def build_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="folder for the tlogs, rows and stats")
     p.add_argument("--config-dir", type=Path, default=None)
     p.add_argument("--duration", type=float, default=None, help="mission duration (default: the scenario's)")
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
     return p
 
 
 class Vehicle:
     """One vehicle's link: its latest local position and HEARTBEAT state, our commands."""
 
-    def __init__(self, index: int, url: str, sysid: int, tlog: Path) -> None:
-        self.index, self.sysid = index, sysid
+    def __init__(self, index: int, url: str, sysid: int, tlog: Path, autopilot: int) -> None:
+        self.index, self.sysid, self.autopilot = index, sysid, autopilot
         self.conn = mavutil.mavlink_connection(url, source_system=255, source_component=M.MAV_COMP_ID_MISSIONPLANNER)
         self.conn.mav.robust_parsing = True
         self.tlog = TlogWriter(tlog)
@@ -69,6 +75,7 @@ class Vehicle:
         self.alt_amsl_m = math.nan
         self.armed = False
         self.custom_mode = 0
+        self.origin: tuple[float, float, float] | None = None  # GPS_GLOBAL_ORIGIN: lat, lon deg, alt m
         self.rows: list[np.ndarray] = []
 
     def drain(self) -> None:
@@ -81,7 +88,9 @@ class Vehicle:
                 self.lpos = m
             elif kind == "GLOBAL_POSITION_INT":
                 self.alt_amsl_m = m.alt / 1000.0
-            elif kind == "HEARTBEAT" and m.autopilot == M.MAV_AUTOPILOT_PX4:
+            elif kind == "GPS_GLOBAL_ORIGIN":
+                self.origin = (m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
+            elif kind == "HEARTBEAT" and m.autopilot == self.autopilot:
                 self.armed = bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
                 self.custom_mode = m.custom_mode
             elif kind == "STATUSTEXT":
@@ -115,42 +124,57 @@ def _wait(vs: list[Vehicle], what: str, ok: Any, timeout_s: float) -> None:
 def fly(args: argparse.Namespace) -> dict[str, Any]:
     cfgs = load_run_configs(args.scenario, args.config_dir, args.duration)
     ocfg = load_offboard((args.config_dir / "offboard.toml") if args.config_dir else None)
-    px4 = ap.Dialect("px4")
+    dialect = ap.Dialect(args.autopilot, hold_mode=COPTER_BRAKE)
     args.out.mkdir(parents=True, exist_ok=True)
-    vs = [Vehicle(i, u, s, args.out / f"offboard{i + 1}_vehicle.tlog") for i, (u, s) in
+    vs = [Vehicle(i, u, s, args.out / f"offboard{i + 1}_vehicle.tlog", dialect.autopilot_id) for i, (u, s) in
           enumerate(zip(args.vehicle, args.sysid, strict=True))]  # fmt: skip
     stats: dict[str, Any] = {"handed_back_because": None, "setpoints": [0, 0]}
     try:
-        for v in vs:  # the position and altitude at 50 Hz
+        for v in vs:  # the position and altitude at 50 Hz, the EKF origin once
             for msg_id in (M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
                 v.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / RATE_HZ)
+            v.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
         _wait(vs, "a local position and altitude", lambda v: v.lpos is not None and math.isfinite(v.alt_amsl_m), 30)
+        if args.autopilot == "ardupilot":  # ArduCopter arms and takes off in GUIDED (and flies the targets there)
+            for v in vs:
+                v.command(M.MAV_CMD_DO_SET_MODE, *dialect.guided_params())
+            _wait(vs, "GUIDED", lambda v: v.custom_mode == COPTER_GUIDED, 10)
         for v in vs:
             v.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
         _wait(vs, "armed", lambda v: v.armed, 10)
         for v in vs:
-            v.command(M.MAV_CMD_NAV_TAKEOFF, *px4.takeoff_params(v.alt_amsl_m, ocfg.takeoff_height_m))
+            v.command(M.MAV_CMD_NAV_TAKEOFF, *dialect.takeoff_params(v.alt_amsl_m, ocfg.takeoff_height_m))
         z0 = [v.lpos.z for v in vs]
         tol = ocfg.takeoff_tolerance_m
         _wait(vs, "at take-off height", lambda v: v.lpos.z <= z0[v.index] - ocfg.takeoff_height_m + tol
               and abs(v.lpos.vz) < 0.2, TAKEOFF_TIMEOUT_S)  # fmt: skip
-        log.info("both at take-off height: anchoring the reference at vehicle 1 and switching to OFFBOARD")
-        stats["mission"] = _mission(vs, cfgs, px4, stats)
+        log.info("both at take-off height: anchoring the reference at vehicle 1, streaming position targets")
+        stats["mission"] = _mission(vs, cfgs, dialect, stats)
         stats["handed_back_because"] = "mission complete"
     finally:
         for v in vs:
-            v.command(M.MAV_CMD_DO_SET_MODE, *px4.hold_params())
+            v.command(M.MAV_CMD_DO_SET_MODE, *dialect.hold_params())
         for v in vs:
             _save(args.out, v, stats)
             v.close()
     return stats
 
 
-def _mission(vs: list[Vehicle], cfgs: Any, px4: ap.Dialect, stats: dict[str, Any]) -> dict[str, float]:
+def origin_offset_ned_m(vs: list[Vehicle]) -> np.ndarray:
+    """Where vehicle 2's EKF origin lies in vehicle 1's local frame (zero without both origins: one frame)."""
+    a, b = vs[0].origin, vs[1].origin
+    if a is None or b is None:
+        return np.zeros(3)
+    return np.array(ned_from_geodetic(*b, *a))
+
+
+def _mission(vs: list[Vehicle], cfgs: Any, dialect: ap.Dialect, stats: dict[str, Any]) -> dict[str, float]:
     traj = Trajectory(cfgs.scenario.reference)
     ref0 = traj.sample(0.0).copy()
     p1 = vs[0].lpos
     shift = np.array([p1.x, p1.y, p1.z]) - ref0[0:3, 0]  # the reference rows: x, y, z, yaw, L
+    frame2 = origin_offset_ned_m(vs)
+    log.info("vehicle 2's EKF origin in vehicle 1's frame: %s m", np.round(frame2, 3).tolist())
     offset = np.zeros((3, 4))
     pva = np.zeros((3, 3))
     period = 1.0 / RATE_HZ
@@ -161,8 +185,9 @@ def _mission(vs: list[Vehicle], cfgs: Any, px4: ap.Dialect, stats: dict[str, Any
     while True:
         now = time.monotonic()
         if t_start is None and now >= t_switch:
-            for v in vs:
-                v.command(M.MAV_CMD_DO_SET_MODE, *px4.offboard_params())
+            if dialect.name == "px4":  # ArduCopter flies position targets in GUIDED, where it already is
+                for v in vs:
+                    v.command(M.MAV_CMD_DO_SET_MODE, *dialect.offboard_params())
             t_start = now
         mission_s = 0.0 if t_start is None else now - t_start
         if mission_s > duration:
@@ -175,6 +200,7 @@ def _mission(vs: list[Vehicle], cfgs: Any, px4: ap.Dialect, stats: dict[str, Any
             pva[0] += shift
             if v.index == 1:
                 pva += offset[:, 1:4]  # laws' xi order: psi, x, y, z
+                pva[0] -= frame2  # into vehicle 2's own local frame
             t_boot_ms = int(v.lpos.time_boot_ms) if v.lpos is not None else 0
             v.position_target(t_boot_ms, pva, float(ref[3, 0]))
             stats["setpoints"][v.index] += 1

@@ -82,7 +82,11 @@ def summarize(res: RunResult, info: RunInfo) -> dict[str, object]:
     ref2 = _vehicle2_global_reference(res)
     e2 = np.stack([res.col(f"q2_{a}_m") for a in "xyz"], axis=1) - ref2
     yaw_err = [np.abs(np.angle(np.exp(1j * (res.col(f"q{i}_yaw_rad") - res.col("ref_yaw_rad"))))) for i in (1, 2)]
-    finite = bool(np.isfinite(res.data).all())
+    # a column NaN throughout is a quantity this harness does not have (a baseline without a law has no UDE
+    # estimates): absent, listed, not a divergence; every other value must be finite
+    absent = [c for j, c in enumerate(res.columns) if res.data.shape[0] and np.isnan(res.data[:, j]).all()]
+    present = [j for j, c in enumerate(res.columns) if c not in absent]
+    finite = bool(np.isfinite(res.data[:, present]).all())
     summary: dict[str, object] = {
         "scenario": info.scenario.name,
         "epsilon": info.gains.epsilon if info.ude_enabled else None,
@@ -108,6 +112,7 @@ def summarize(res: RunResult, info: RunInfo) -> dict[str, object]:
         "peer_packets_missing": int(info.peer_packets_missing),
         "nan_rejects": int(info.nan_rejects),
         "all_finite": finite,
+        "absent_columns": absent,
         "sim_time_s": float(t[-1]),
         "sim_wall_s": float(info.wall_s),
         "real_time_factor": float(t[-1] / info.wall_s) if info.wall_s > 0 else math.inf,

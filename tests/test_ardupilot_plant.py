@@ -1,0 +1,50 @@
+"""Real ArduCopter SITL (4.x, ``--model JSON``) inside the Y-cable plant: ``ycable sitl --ardupilot --ardupilot-only``.
+
+Skipped, with the reason, where no build is found: ``YCABLE_ARDUPILOT_DIR`` must name an ArduPilot checkout
+built with ``./waf configure --board sitl && ./waf copter``. Paced to the wall clock: about a minute and a
+half (ArduCopter's EKF and GPS need about 50 s of simulated time before it arms).
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ycable.launcher.ardupilot_process import ARDUPILOT_DIR_ENV, SERIAL0_BASE, ardupilot_dir
+from ycable.launcher.children import port_free
+from ycable.launcher.sitl_ardupilot import run_sitl_ardupilot
+
+pytestmark = [
+    pytest.mark.processes,
+    pytest.mark.skipif(
+        ardupilot_dir() is None,
+        reason=f"real ArduCopter SITL not available: set {ARDUPILOT_DIR_ENV} to an ArduPilot checkout built with "
+        "`./waf configure --board sitl && ./waf copter` (it must contain build/sitl/bin/arducopter)",
+    ),
+]
+FIRST = 6  # instances 6 and 7: MAVLink 5820/5830, physics 9062/9072
+
+
+def test_two_arducopters_carry_the_payload_with_their_own_position_control(tmp_path: Path) -> None:
+    """25 s of scenario 1: both ArduCopters boot on our airframe (read back and compared by the launcher), arm
+    in GUIDED, take off from their stands and fly their references; the payload hangs taut (no slack), the
+    formation-size error after 10 s stays within 5 cm, and both dataflash logs are in the run folder;
+    nothing is left running or bound."""
+    result = run_sitl_ardupilot("scenario1", tmp_path, ardupilot_dir(), duration_s=25.0, first_instance=FIRST)
+    t = result.col("t_s")
+    err = np.abs(result.col("L_m") - result.col("L_d_m"))[t >= 10.0]
+    # the baseline keeps its mission clock on the wall clock: a host that falls behind real time shortens the
+    # mission in simulated time (once 25 s of wall time were 23.7 s simulated), so the bound is loose
+    assert t[-1] >= 15.0 and err.size > 600 and result.summary["all_finite"]
+    assert err.max() <= 0.05, f"formation error {err.max():.3f} m"
+    assert result.summary["slack_events"] == 0
+    assert len(result.summary["dataflash_logs"]) >= 2  # type: ignore[arg-type]
+    stats = json.loads((tmp_path / "plant_stats.json").read_text())
+    assert all(s is not None for s in stats["stand_left_s"])
+    for i in (0, 1):
+        assert port_free(SERIAL0_BASE + 10 * (FIRST + i))
+        assert port_free(9002 + 10 * (FIRST + i), socket.SOCK_DGRAM)

@@ -1,0 +1,143 @@
+"""Real ArduCopter SITL processes flying the plant's JSON physics: find the build, start an instance, stop it.
+
+Instance N (``arducopter --model JSON -I N``) takes its physics from UDP 9002 + 10 N (the plant,
+``ycable plant --ardupilot-sim``) and serves MAVLink on SERIAL0, TCP 5760 + 10 N (one client at a time). It
+runs in its own folder (its eeprom, logs and ``ID.parm`` with ``MAV_SYSID``: this firmware's name; older
+releases call it SYSID_THISMAV), with ``--defaults`` = ArduPilot's SITL copter defaults, our airframe, ID.parm,
+and ``--home`` = the ground below its start point. It is stopped by its own process group.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+from pymavlink import mavutil
+
+from mavlink_bridge.autopilot import decode_param_value
+
+ARDUPILOT_DIR_ENV = "YCABLE_ARDUPILOT_DIR"
+BINARY = Path("build/sitl/bin/arducopter")
+COPTER_DEFAULTS = Path("Tools/autotest/default_params/copter.parm")
+SERIAL0_BASE = 5760  # TCP 5760 + 10 N
+STOP_TIMEOUT_S = 5.0
+EKF_READY = (mavutil.mavlink.EKF_ATTITUDE | mavutil.mavlink.EKF_VELOCITY_HORIZ | mavutil.mavlink.EKF_POS_HORIZ_ABS
+             | mavutil.mavlink.EKF_POS_VERT_ABS)  # fmt: skip
+
+
+def ardupilot_dir() -> Path | None:
+    """The ArduPilot checkout named by ``YCABLE_ARDUPILOT_DIR``; None if unset or it has no SITL build."""
+    value = os.environ.get(ARDUPILOT_DIR_ENV, "").strip()
+    if not value:
+        return None
+    root = Path(value).expanduser().resolve()
+    return root if (root / BINARY).is_file() else None
+
+
+def arducopter_binary(root: Path) -> Path:
+    """``build/sitl/bin/arducopter`` of an ArduPilot checkout; FileNotFoundError naming what is missing."""
+    path = Path(root).expanduser().resolve() / BINARY
+    if not path.is_file():
+        raise FileNotFoundError(f"no ArduCopter SITL build: expected {path} (`./waf configure --board sitl` "
+                                "and `./waf copter` in an ArduPilot checkout)")  # fmt: skip
+    return path
+
+
+def write_parm(path: Path, params: dict[str, float]) -> Path:
+    """An ArduPilot .parm file (``NAME VALUE`` per line)."""
+    lines = [f"{n} {int(v) if v == int(v) else repr(float(v))}" for n, v in params.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def start_arducopter(
+    binary: Path, instance: int, folder: Path, home: tuple[float, float, float], parms: list[Path], sysid: int
+) -> subprocess.Popen[bytes]:
+    """Start ``arducopter --model JSON -I instance`` in ``folder`` (created empty), its output to arducopter.log."""
+    folder.mkdir(parents=True, exist_ok=False)
+    id_parm = write_parm(folder / "ID.parm", {"MAV_SYSID": sysid})
+    root = binary.parents[3]  # <checkout>/build/sitl/bin/arducopter
+    defaults = ",".join(str(p) for p in [root / COPTER_DEFAULTS, *parms, id_parm])
+    lat, lon, alt = home
+    argv = [str(binary), "--model", "JSON", "-I", str(instance), "-w", "--serial0", "tcp:0", "--defaults", defaults,
+            "--home", f"{lat:.9f},{lon:.9f},{alt:.3f},0"]  # fmt: skip
+    with (folder / "arducopter.log").open("wb") as out:
+        return subprocess.Popen(argv, cwd=folder, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)  # fmt: skip
+
+
+def stop_arducopter(proc: subprocess.Popen[bytes], timeout_s: float = STOP_TIMEOUT_S) -> None:
+    """SIGTERM to its process group, SIGKILL after ``timeout_s``."""
+    if proc.poll() is not None:
+        return
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout_s)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def connect(instance: int, timeout_s: float = 30.0) -> Any:
+    """A MAVLink connection to instance N's SERIAL0 (TCP 5760 + 10 N), retried until it listens."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return mavutil.mavlink_connection(f"tcp:127.0.0.1:{SERIAL0_BASE + 10 * instance}", source_system=255,
+                                              source_component=mavutil.mavlink.MAV_COMP_ID_MISSIONPLANNER)  # fmt: skip
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
+def wait_ready(conn: Any, sysid: int, proc: subprocess.Popen[bytes], timeout_s: float) -> float:
+    """Until the EKF has an absolute position (EKF_STATUS_REPORT) and the pre-arm checks pass (SYS_STATUS
+    PREARM_CHECK); returns the seconds it took. RuntimeError if the process exits, TimeoutError with what is
+    still missing otherwise."""
+    t0 = time.monotonic()
+    ekf = prearm = False
+    why = ""  # ArduCopter's latest "PreArm: ..." text: what the checks still refuse
+    conn.mav.request_data_stream_send(sysid, 1, mavutil.mavlink.MAV_DATA_STREAM_ALL, 4, 1)
+    while not (ekf and prearm):
+        if proc.poll() is not None:
+            raise RuntimeError(f"arducopter (system {sysid}) exited with {proc.returncode}")
+        if time.monotonic() - t0 > timeout_s:
+            missing = [w for w, ok in (("EKF position", ekf), ("pre-arm checks", prearm)) if not ok]
+            raise TimeoutError(f"ArduCopter system {sysid} not ready in {timeout_s:g} s (no {', '.join(missing)})"
+                               + (f"; it says {why!r}" if why else ""))  # fmt: skip
+        m = conn.recv_match(type=["EKF_STATUS_REPORT", "SYS_STATUS", "STATUSTEXT"], blocking=True, timeout=0.5)
+        if m is None or m.get_srcSystem() != sysid:
+            continue
+        if m.get_type() == "STATUSTEXT":
+            if "PreArm" in m.text:
+                why = m.text
+        elif m.get_type() == "EKF_STATUS_REPORT":
+            ekf = (m.flags & EKF_READY) == EKF_READY
+        else:
+            prearm = bool(m.onboard_control_sensors_health & mavutil.mavlink.MAV_SYS_STATUS_PREARM_CHECK)
+    return time.monotonic() - t0
+
+
+def read_param(conn: Any, sysid: int, name: str, timeout_s: float = 3.0) -> float:
+    """PARAM_REQUEST_READ and the value PARAM_VALUE answers (ArduPilot sends numbers C-cast, not byte-wise)."""
+    deadline = time.monotonic() + timeout_s
+    next_send = 0.0
+    while (now := time.monotonic()) < deadline:
+        if now >= next_send:
+            conn.mav.param_request_read_send(sysid, 1, name.encode(), -1)
+            next_send = now + 0.5
+        m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.1)
+        if m is not None and m.get_srcSystem() == sysid:
+            pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode(errors="replace")
+            if pid.rstrip("\x00") == name:
+                return decode_param_value(float(m.param_value), int(m.param_type), bytewise=False)
+    raise TimeoutError(f"ArduCopter system {sysid}: parameter {name} not read in {timeout_s:g} s")
