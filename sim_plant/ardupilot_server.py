@@ -242,16 +242,12 @@ class ArduPilotJsonServer:
         p = self.plant
         stats: dict[str, object] = {
             "mode": "ardupilot",
+            **p.run_stats(),
             "wall_s": wall_s,
             "steps": steps,
-            "sim_time_s": p.t_s,
             "stand_left_s": self.stand_left_s,
             "max_behind_wall_s": self.lateness.max_behind_s,
             "late_events": self.lateness.events,
-            "tension_min_n": p.min_tension_n if math.isfinite(p.min_tension_n) else None,
-            "slack_events": p.slack_events,
-            "slack_time_s": p.slack_time_s,
-            "plant_hz": 1.0 / p.dt_s,
             "plant_fault": self.fault,
             "payload_released_s": self.release_t_s,
             "vehicles": [

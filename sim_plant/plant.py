@@ -139,6 +139,16 @@ class Plant:
         w = self.y[o : o + 4]
         return float(self.vehicle.rotor.thrust_coeff * np.dot(w, w))
 
+    def run_stats(self) -> dict[str, object]:
+        """The cable's and the physics' figures every plant server reports (JSON-ready)."""
+        return {
+            "sim_time_s": self.t_s,
+            "tension_min_n": self.min_tension_n if math.isfinite(self.min_tension_n) else None,  # None: never flew
+            "slack_events": self.slack_events,
+            "slack_time_s": self.slack_time_s,
+            "plant_hz": 1.0 / self.dt_s,
+        }
+
     @property
     def released(self) -> bool:
         return self.prm[dyn.P_RELEASED] > 0.5

@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -289,17 +288,13 @@ class Px4PlantServer(PlantServer):
         p = self.plant
         stats: dict[str, object] = {
             "mode": "px4",
+            **p.run_stats(),
             "wall_s": wall_s,
             "steps": steps,
-            "sim_time_s": p.t_s,
             "lockstep_from_s": self.lockstep_s,
             "max_behind_wall_s": self.lateness.max_behind_s,
             "late_events": self.lateness.events,
             "stand_left_s": self.stand_left_s,
-            "tension_min_n": p.min_tension_n if math.isfinite(p.min_tension_n) else None,
-            "slack_events": p.slack_events,
-            "slack_time_s": p.slack_time_s,
-            "plant_hz": 1.0 / p.dt_s,
             "plant_fault": self.fault,
             "payload_released_s": self.release_t_s,
             "vehicles_lost": [lk.index + 1 for lk in self.links if lk.lost],
