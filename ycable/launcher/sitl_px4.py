@@ -394,15 +394,17 @@ def _mission_flown(out: Path, px4_only: bool) -> None:
 
 
 def _stop(run: Px4Run) -> None:
-    """Controllers (Ctrl-C: their clean exit), PX4 (process groups), the plant (Ctrl-C: rows and stats)."""
+    """Controllers (Ctrl-C: their clean exit), the plant (Ctrl-C: rows and stats), then the autopilots (process
+    groups). The plant goes before the autopilots: once they are gone it ends by itself (both links lost) and
+    writes its records, and a Ctrl-C arriving while it writes them would lose them."""
     for c in run.children:
         if c.name.startswith("offboard"):
             interrupt(c, 15.0)
-    for proc, inst, _log in run.px4:
-        run.stop_autopilot(proc, inst)
     for c in run.children:
         if c.name == "plant":
             interrupt(c, 10.0)
+    for proc, inst, _log in run.px4:
+        run.stop_autopilot(proc, inst)
     stop_all(run.children)
     _collect_ulogs(run)
 
