@@ -241,7 +241,9 @@ def test_realtime_mode_paces_the_run_and_vehicle_1_follows_an_offboard_stream(tm
         res = run_sitl("scenario4", tmp_path, duration_s=6.0, realtime=True, speed=2.0, on_started=stream)
     finally:
         stop.set()
-    assert res.summary["sim_wall_s"] == pytest.approx(3.0, rel=0.15)
+    # paced: never faster than 6 s / speed 2 = 3 s; slower only when the shared host stalls the processes
+    # (seen: 4.2 s once under load), so the upper bound is generous
+    assert 3.0 * 0.97 <= res.summary["sim_wall_s"] <= 3.0 * 2.0
     assert res.col("ref_x_m")[-1] == pytest.approx(target[0])
     assert res.col("ref_z_m")[-1] == pytest.approx(target[2])
     assert res.col("q1_x_m")[-1] > 0.2  # it flew there (and vehicle 2 followed through the guidance law)
