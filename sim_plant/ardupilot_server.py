@@ -18,7 +18,6 @@ the hook vehicle's gripper servo goes from the grab to the release PWM.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import select
@@ -36,6 +35,7 @@ from ground.log_rows import PLANT_ROW
 from ground.scenario import Scenario
 from mavlink_bridge.ardupilot_json import parse_servo_packet, sensor_line
 from sim_plant.plant import Plant, PlantFault
+from sim_plant.records import write_records
 from sim_plant.vehicle_mode import ROWS_CHUNK
 from sim_plant.wall_clock import Lateness
 
@@ -238,7 +238,6 @@ class ArduPilotJsonServer:
         return stats
 
     def _finish(self, rows: np.ndarray, wall_s: float, steps: int) -> dict[str, object]:
-        np.save(self.out_dir / "plant_rows.npy", rows)
         p = self.plant
         stats: dict[str, object] = {
             "mode": "ardupilot",
@@ -261,8 +260,7 @@ class ArduPilotJsonServer:
                 for lk in self.links
             ],  # fmt: skip
         }
-        (self.out_dir / "plant_stats.json").write_text(json.dumps(stats, indent=2))
-        log.info("stopped at t = %.3f s: %d log rows and the stats written", p.t_s, rows.shape[0])
+        write_records(self.out_dir, rows, stats, p.t_s)
         return stats
 
     def close(self) -> None:

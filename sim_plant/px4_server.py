@@ -37,7 +37,6 @@ The release hook opens when the hook vehicle's gripper output, armed, goes from 
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -56,6 +55,7 @@ from mavlink_bridge import hil
 from mavlink_bridge.vision_odometry import odometry_fields
 from sim_plant.plant import PlantFault
 from sim_plant.px4_sensors import Px4Sensors, steps_per_sample
+from sim_plant.records import write_records
 from sim_plant.server import LockstepError, PlantServer, VehicleLink
 from sim_plant.vehicle_mode import ROWS_CHUNK
 from sim_plant.wall_clock import Lateness
@@ -284,7 +284,6 @@ class Px4PlantServer(PlantServer):
             self._service(0.5)
 
     def _finish(self, rows: np.ndarray, wall_s: float, steps: int) -> dict[str, object]:
-        np.save(self.out_dir / "plant_rows.npy", rows)
         p = self.plant
         stats: dict[str, object] = {
             "mode": "px4",
@@ -315,6 +314,5 @@ class Px4PlantServer(PlantServer):
                 "home": list(self.px4.home),
             },  # fmt: skip
         }
-        (self.out_dir / "plant_stats.json").write_text(json.dumps(stats, indent=2))
-        log.info("stopped at t = %.3f s: %d log rows and the stats written", p.t_s, rows.shape[0])
+        write_records(self.out_dir, rows, stats, p.t_s)
         return stats
