@@ -59,9 +59,14 @@ class FakeArduPilot:
                         self.lost = json.loads(data)  # "lost": ArduPilot never saw it, so it sends the frame again
                         s.sendto(servo_packet(1000, frame, pwm), ("127.0.0.1", self.port))
                         data = s.recv(65536)
+                    answer = json.loads(data)
+                    while self.answers and answer["timestamp"] <= self.answers[-1]["timestamp"]:
+                        # the late answer to a frame re-sent after a timeout: its time does not advance, and
+                        # ArduPilot's SIM_JSON steps nothing for it (deltat 0); wait for this frame's answer
+                        answer = json.loads(s.recv(65536))
                 except (TimeoutError, OSError):
                     continue  # re-send the same frame, as ArduPilot does
-                self.answers.append(json.loads(data))
+                self.answers.append(answer)
                 frame += 1
 
 
