@@ -14,7 +14,8 @@ Phases::
 * Healthy = own telemetry fresh and at rate, the autopilot's safety parameters read and acceptable
   (:mod:`flightstack.autopilot_checks`), and a fresh peer packet whose sender reports the same
   (STATUS_READY).
-* STREAMING sends setpoints (PX4 wants > 2 Hz for > 1 s before OFFBOARD) and, only when arming was
+* STREAMING sends setpoints (PX4 wants > 2 Hz for > 1 s before OFFBOARD; ArduCopter gets none here:
+  ``pre_stream`` False) and, only when arming was
   requested (``--arm`` or a ground station's ARM), arms; without a request it waits for the pilot.
   With a take-off requested (``--takeoff``) it then asks the autopilot for its own vertical take-off
   (MAV_CMD_NAV_TAKEOFF) and waits while ``takeoff_problem`` says the vehicle is not yet steady at the
@@ -26,7 +27,10 @@ Phases::
   handing back or dropping out of the formation, a lost ground station, a velocity limit, a stop
   request, the mission's end) hands the vehicle back: setpoints stop and the autopilot's hold mode is
   requested until the HEARTBEAT shows it has left OFFBOARD. If the autopilot left OFFBOARD itself
-  (pilot, failsafe), nothing is commanded over it.
+  (pilot, failsafe), nothing is commanded over it. A disarm (the autopilot's landed auto-disarm, a
+  failsafe, a pilot's kill switch) hands back at once from SWITCHING or ENGAGED, and also during the
+  take-off: the tick that sees it sends nothing more, and its reason is not a clean end
+  (:func:`clean_end`).
 * Before SWITCHING nothing is in our hands, so a problem there only returns to WAIT_HEALTHY.
 """
 
@@ -44,6 +48,16 @@ CMD_ARM = "arm"
 CMD_OFFBOARD = "offboard"
 CMD_HOLD = "hold"
 CMD_TAKEOFF = "takeoff"
+DISARMED = "the autopilot disarmed"
+MISSION_COMPLETE = "mission complete"
+STOPPED = "stopped (Ctrl-C / SIGTERM)"
+PEER_HANDED_BACK = "peer handed its vehicle back"
+
+
+def clean_end(reason: str) -> bool:
+    """A hand-back that is no failure of this vehicle: the mission flown, a stop asked for, or the peer's own
+    hand-back (which its own controller reports); "" is a controller that never got that far."""
+    return reason in ("", MISSION_COMPLETE, STOPPED, PEER_HANDED_BACK)
 
 
 class Phase(Enum):
@@ -93,7 +107,7 @@ class Actions:
 class OffboardSupervisor:
     """Phase logic of one vehicle (see the module docstring)."""
 
-    def __init__(self, pre_offboard_s: float, retry_s: float, attempts: int) -> None:
+    def __init__(self, pre_offboard_s: float, retry_s: float, attempts: int, pre_stream: bool = True) -> None:
         if not pre_offboard_s > 1.0:
             raise ValueError("PX4 needs the setpoint stream for more than 1 s before OFFBOARD")
         if not (retry_s > 0 and attempts >= 1):
@@ -101,6 +115,7 @@ class OffboardSupervisor:
         self.pre_offboard_s = pre_offboard_s
         self.retry_s = retry_s
         self.attempts = attempts
+        self.pre_stream = pre_stream  # stream (neutral) setpoints before the switch (PX4's rule)
         self.phase = Phase.WAIT_HEALTHY
         self.reason = ""  # why the vehicle was handed back
         self.peer_was_engaged = False
@@ -125,7 +140,9 @@ class OffboardSupervisor:
             self._handed_back(inp, act)
         else:
             trip = self._trip(inp)
-            if self.phase in (Phase.SWITCHING, Phase.ENGAGED) and trip:
+            if self._disarmed(inp):
+                self._hand_back(inp, act, DISARMED, command_hold=False)
+            elif self.phase in (Phase.SWITCHING, Phase.ENGAGED) and trip:
                 self._hand_back(inp, act, trip, command_hold=not self._autopilot_left(inp))
             elif self.phase in (Phase.SWITCHING, Phase.ENGAGED) and self._autopilot_left(inp):
                 self._hand_back(inp, act, "the autopilot left OFFBOARD", command_hold=False)
@@ -154,7 +171,7 @@ class OffboardSupervisor:
         if not inp.peer_fresh:
             return "peer lost"
         if inp.peer_status & STATUS_HANDED_BACK:
-            return "peer handed its vehicle back"
+            return PEER_HANDED_BACK
         if not inp.peer_status & STATUS_READY:
             return "peer not ready"
         if self.peer_was_engaged and not inp.peer_status & STATUS_ENGAGED:
@@ -164,6 +181,13 @@ class OffboardSupervisor:
         if inp.velocity_problem:
             return inp.velocity_problem
         return ""
+
+    def _disarmed(self, inp: Inputs) -> bool:
+        """Disarmed while in our hands, or after its take-off was accepted: nothing to fly any more."""
+        in_hands = self.phase in (Phase.SWITCHING, Phase.ENGAGED) or (
+            self.phase == Phase.STREAMING and inp.takeoff_requested and inp.takeoff_accepted
+        )
+        return in_hands and not inp.autopilot_armed
 
     def _autopilot_left(self, inp: Inputs) -> bool:
         return self.phase == Phase.ENGAGED and not inp.autopilot_offboard
@@ -182,7 +206,7 @@ class OffboardSupervisor:
             self.phase = Phase.STREAMING
             self._stream_start_s = inp.now_s
             act.messages.append(("info", "both vehicles healthy: streaming setpoints"))
-        act.stream = True
+        act.stream = self.pre_stream
         if not inp.autopilot_armed:
             if inp.arm_requested:
                 self._command(inp, act, CMD_ARM)

@@ -15,6 +15,10 @@ MIN_SETPOINT_HZ = 50.0  # the issue's floor; PX4 itself needs > 2 Hz
 TELEMETRY_STREAMS = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION")
 FRAME_SOURCES = ("mocap", "gps")  # [frame] source: one shared external frame, or per-vehicle GPS EKF origins
 FRAME_GATES = ("enforce", "warn")  # [frame] gate: refuse to engage on a poor frame, or only warn (research runs)
+# [ardupilot] hold_mode: the ArduCopter modes that hold where they are with no pilot input (docs/offboard.md,
+# "Hand-back on ArduCopter"); LOITER, ALT_HOLD and POSHOLD follow the throttle stick and descend without one.
+# Mode numbers as mavlink_bridge.modes (this layer does not import it).
+ARDUPILOT_HOLD_MODES = {17: "BRAKE", 4: "GUIDED"}
 FORMATION_ORIGIN_VEHICLE1 = "vehicle1"  # [frame] formation_origin: vehicle 1's EKF origin (else [lat, lon, alt])
 
 
@@ -37,6 +41,7 @@ class OffboardConfig:
     setpoint_hz: float = 50.0
     component_id: int = 191
     heartbeat_wait_s: float = 30.0
+    autopilot_heartbeat_hz: float = 50.0  # the autopilot's HEARTBEAT asked at this rate: a disarm seen within 1 / this
     ude_min_ticks: float = 4.0
     stream_rates_hz: tuple[tuple[str, float], ...] = (("LOCAL_POSITION_NED", 50.0), ("ATTITUDE_QUATERNION", 50.0))
     min_rate_fraction: float = 0.6
@@ -63,7 +68,7 @@ class OffboardConfig:
     ardupilot_thrust_meaning: str = "climb_rate"
     climb_rate_up_m_s: float = 2.5
     climb_rate_down_m_s: float = 1.5
-    ardupilot_hold_mode: int = 5
+    ardupilot_hold_mode: int = 17  # BRAKE
     params_read_timeout_s: float = 5.0
     px4_offboard_loss_max_s: float = 1.0
     px4_loss_actions: tuple[int, ...] = (0, 5)
@@ -118,12 +123,17 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
         hover = thr.number("hover_thrust", gt=0, lt=1)
     comp = link.integer("component_id", 1, 255)
     hold = ap.integer("hold_mode", 0, 255)
+    if hold not in ARDUPILOT_HOLD_MODES:
+        names = ", ".join(f"{n} ({name})" for n, name in ARDUPILOT_HOLD_MODES.items())
+        raise ap.error("hold_mode", f"must be an ArduCopter mode that holds without a pilot: {names}; got {hold}, "
+                                    "which follows the sticks (LOITER 5, ALT_HOLD 2, POSHOLD 16) or does not hold")  # fmt: skip
     attempts = mode.integer("mode_attempts", 1, 100)
     bad = tel.integer("max_bad_samples", 1, 1000)
     cfg = OffboardConfig(
         setpoint_hz=link.number("setpoint_hz", ge=MIN_SETPOINT_HZ, le=1000),
         component_id=int(comp),
         heartbeat_wait_s=link.number("heartbeat_wait_s", gt=0),
+        autopilot_heartbeat_hz=link.number("autopilot_heartbeat_hz", ge=1, le=1000),
         ude_min_ticks=loop.number("ude_min_ticks", ge=1, le=100),
         stream_rates_hz=rates,
         min_rate_fraction=tel.number("min_rate_fraction", gt=0, le=1),

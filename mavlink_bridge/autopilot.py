@@ -4,7 +4,8 @@
   the hold we hand back to is AUTO.LOITER (main 4, sub 3). MAV_CMD_DO_SET_MODE: param1 =
   MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 = main, param3 = sub.
 * ArduPilot Copter: ``custom_mode`` is the mode number; GUIDED_NOGPS = 20 takes SET_ATTITUDE_TARGET
-  without a position estimate; the hold is LOITER = 5 by default (configurable: BRAKE = 17 ...).
+  without a position estimate (and GUIDED = 4 flies it as well); the hold is BRAKE = 17 by default (or
+  GUIDED; never LOITER, which follows the throttle stick and descends without a pilot).
   MAV_CMD_DO_SET_MODE: param1 = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 = the mode number.
 
 Both take SET_ATTITUDE_TARGET with ``type_mask`` = ignore the three body rates (attitude + thrust);
@@ -43,7 +44,7 @@ class Dialect:
     """Mode numbers and names of one autopilot."""
 
     name: str
-    hold_mode: int = 5  # ArduPilot only: the mode number to hand back to
+    hold_mode: int = 17  # ArduPilot only: the mode number to hand back to (BRAKE; offboard.toml [ardupilot])
 
     @property
     def autopilot_id(self) -> int:
@@ -66,6 +67,13 @@ class Dialect:
         if self.name == "px4":
             return CUSTOM_MODE_ENABLED, float(PX4_MAIN_MODE_AUTO), float(PX4_AUTO_SUB_MODE_LOITER)
         return CUSTOM_MODE_ENABLED, float(self.hold_mode), 0.0
+
+    @property
+    def streams_before_switch(self) -> bool:
+        """PX4 refuses OFFBOARD without a setpoint stream for more than 1 s before the switch; ArduCopter needs
+        none, and must get none: in GUIDED (its take-off) it flies SET_ATTITUDE_TARGET, which would end the
+        take-off it is climbing in."""
+        return self.name == "px4"
 
     @property
     def params_bytewise(self) -> bool:

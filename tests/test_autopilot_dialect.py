@@ -41,8 +41,10 @@ def test_px4_mode_params() -> None:
 
 def test_ardupilot_mode_params() -> None:
     assert APM.offboard_params() == (1.0, 20.0, 0.0)
-    assert APM.hold_params() == (1.0, 5.0, 0.0)  # LOITER by default
-    assert Dialect("ardupilot", hold_mode=17).hold_params() == (1.0, 17.0, 0.0)  # BRAKE
+    assert APM.hold_params() == (1.0, 17.0, 0.0)  # BRAKE by default (LOITER descends without a pilot)
+    assert Dialect("ardupilot", hold_mode=4).hold_params() == (1.0, 4.0, 0.0)  # GUIDED
+    assert APM.guided_params() == (1.0, 4.0, 0.0)
+    assert not APM.streams_before_switch and PX4.streams_before_switch
 
 
 @pytest.mark.parametrize(

@@ -51,7 +51,7 @@ def test_repo_file_loads() -> None:
     assert cfg.pre_offboard_stream_s == 1.5 and cfg.mode_retry_s == 1.0 and cfg.mode_attempts == 5
     assert cfg.max_bad_samples == 5 and isinstance(cfg.max_bad_samples, int)
     assert cfg.hover_thrust is None  # "model"
-    assert cfg.ardupilot_thrust_meaning == "climb_rate" and cfg.ardupilot_hold_mode == 5
+    assert cfg.ardupilot_thrust_meaning == "climb_rate" and cfg.ardupilot_hold_mode == 17
     assert isinstance(cfg.component_id, int) and isinstance(cfg.mode_attempts, int)
 
 
@@ -162,6 +162,7 @@ def test_thrust_min_not_below_max(tmp_path: Path, thr_min: str, thr_max: str) ->
         ("component_id", "256", "link.component_id"),
         ("component_id", "191.5", "link.component_id"),
         ("hold_mode", "300", "ardupilot.hold_mode"),
+        ("autopilot_heartbeat_hz", "0.5", "link.autopilot_heartbeat_hz"),
     ],
 )
 def test_bad_value(tmp_path: Path, key: str, value: str, dotted: str) -> None:
@@ -223,4 +224,13 @@ def test_boundary_values_accepted(tmp_path: Path) -> None:
     assert load_offboard(variant(tmp_path, "setpoint_hz", "50.0")).setpoint_hz == 50.0
     assert load_offboard(variant(tmp_path, "pre_offboard_stream_s", "1.01")).pre_offboard_stream_s == 1.01
     assert load_offboard(variant(tmp_path, "thrust_meaning", '"thrust"')).ardupilot_thrust_meaning == "thrust"
-    assert load_offboard(variant(tmp_path, "hold_mode", "17")).ardupilot_hold_mode == 17
+    assert load_offboard(variant(tmp_path, "hold_mode", "4")).ardupilot_hold_mode == 4  # GUIDED: holds its stopping point
+
+
+@pytest.mark.parametrize("mode", ["5", "2", "16", "0", "9", "20"])  # LOITER ALT_HOLD POSHOLD STABILIZE LAND GUIDED_NOGPS
+def test_a_hand_back_mode_that_follows_the_sticks_is_refused(tmp_path: Path, mode: str) -> None:
+    """Real ArduCopter SITL without a pilot (throttle stick low) descended at 2.44 m/s in LOITER after the hand-back
+    and hit the ground 3 s later (issue 15): only BRAKE and GUIDED hold without one; LAND lands; GUIDED_NOGPS is
+    the mode we fly in, no hold."""
+    err = load_error(variant(tmp_path, "hold_mode", mode))
+    assert err.key == "ardupilot.hold_mode" and "BRAKE" in str(err) and "holds without a pilot" in str(err)

@@ -181,9 +181,11 @@ def formation(tmp_path: Path) -> Iterator[Formation]:
         yield f
 
 
-def _vehicles(f: Formation) -> list[dict[str, object]]:
-    assert f.interrupt("offboard1") == 0
-    assert f.interrupt("offboard2") == 0
+def _vehicles(f: Formation, codes: tuple[int, int] = (0, 0)) -> list[dict[str, object]]:
+    """Stop everything; each controller's exit code: 1 where its own formation ended by a failure (telemetry,
+    a lost ground station or peer), 0 after a clean end (Ctrl-C, or its peer's hand-back, which the peer reports)."""
+    assert f.interrupt("offboard1") == codes[0]
+    assert f.interrupt("offboard2") == codes[1]
     assert f.interrupt("plant") == 0
     return f.plant_stats()["vehicles"]  # type: ignore[return-value]
 
@@ -198,7 +200,7 @@ def test_telemetry_loss_hands_back_to_hold(formation: Formation) -> None:
     print(f"telemetry cut -> hand-back after {dt * 1e3:.0f} ms (stale timeout {cfg.stale_timeout_s:g} s)")
     assert dt < cfg.stale_timeout_s + 0.25
     formation.wait_for("offboard2", "handing back to the autopilot's hold: peer handed its vehicle back", 2.0)
-    v1, v2 = _vehicles(formation)
+    v1, v2 = _vehicles(formation, (1, 0))
     assert v1["mode"] == v2["mode"] == "AUTO.LOITER"
     assert v1["offboard_losses"] == 0  # the hold command got through before PX4's own COM_OF_LOSS_T
     assert v2["offboard_losses"] == 0
@@ -213,7 +215,7 @@ def test_peer_loss_hands_back_and_the_orphan_falls_back_by_com_of_loss_t(formati
     print(f"peer killed -> vehicle 1 hand-back after {dt * 1e3:.0f} ms (peer timeout {cfg.peer_timeout_s:g} s)")
     assert dt < cfg.peer_timeout_s + 0.25
     formation.wait_for("plant", "vehicle 2: offboard lost", 3.0)  # no controller left: PX4's own failsafe
-    assert formation.interrupt("offboard1") == 0
+    assert formation.interrupt("offboard1") == 1  # its formation ended early: not a clean exit
     assert formation.interrupt("plant") == 0
     v1, v2 = formation.plant_stats()["vehicles"]  # type: ignore[misc]
     assert v1["mode"] == v2["mode"] == "AUTO.LOITER"
@@ -236,7 +238,7 @@ def test_ground_station_loss_hands_back(formation: Formation) -> None:
                             cfg.gcs_timeout_s + 3.0)  # fmt: skip
     print(f"ground station silent -> hand-back after {dt:.2f} s (timeout {cfg.gcs_timeout_s:g} s)")
     assert cfg.gcs_timeout_s - 0.5 < dt < cfg.gcs_timeout_s + 1.0
-    v1, v2 = _vehicles(formation)
+    v1, v2 = _vehicles(formation, (1, 0))
     assert v1["mode"] == v2["mode"] == "AUTO.LOITER"
 
 
@@ -411,7 +413,7 @@ def test_corrupt_telemetry_never_reaches_a_setpoint(formation: Formation) -> Non
     assert "handing back" not in formation.log("offboard1")  # single bad samples are not a reason to stop
     relay.position_offset_m = 5.0  # the estimate jumped and stays there
     formation.wait_for("offboard1", "handing back to the autopilot's hold: telemetry: .* bad position samples", 2.0)
-    v1, v2 = _vehicles(formation)
+    v1, v2 = _vehicles(formation, (1, 0))
     assert v1["mode"] == v2["mode"] == "AUTO.LOITER"
     stats = json.loads((formation.out / "offboard1_stats.json").read_text())
     tel = stats["telemetry"]

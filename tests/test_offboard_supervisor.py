@@ -11,10 +11,15 @@ from flightstack.offboard_supervisor import (
     CMD_HOLD,
     CMD_OFFBOARD,
     CMD_TAKEOFF,
+    DISARMED,
+    MISSION_COMPLETE,
+    PEER_HANDED_BACK,
+    STOPPED,
     Actions,
     Inputs,
     OffboardSupervisor,
     Phase,
+    clean_end,
 )
 from ground.peer_packet import STATUS_ARMED, STATUS_ENGAGED, STATUS_HANDED_BACK, STATUS_READY
 
@@ -401,3 +406,50 @@ def test_no_takeoff_command_when_already_at_height_or_not_requested() -> None:
         rig = Rig()
         rig.run(3.0, **overrides)
         assert rig.commands(CMD_TAKEOFF) == [] and rig.sup.phase == Phase.ENGAGED
+
+
+def test_a_disarm_while_engaged_hands_back_in_that_tick_and_is_no_clean_end() -> None:
+    """Real ArduCopter disarmed vehicle 1 by its landed auto-disarm and ycable streamed on to it, then reported
+    "mission complete" (issue 15): the tick that sees the disarm sends nothing, commands nothing (a disarmed
+    vehicle has no hold to go to), and the reason is a failure."""
+    rig = engaged_rig()
+    t_disarm = rig.t
+    rig.ap.armed = False  # still in GUIDED_NOGPS: ArduCopter keeps the mode when it disarms
+    act = rig.step(healthy(peer_status=PEER_ENGAGED))
+    assert rig.sup.phase == Phase.HANDED_BACK and rig.sup.reason == DISARMED
+    assert not act.stream and act.commands == [] and rig.sup.hold_confirmed
+    assert act.status & STATUS_HANDED_BACK  # the peer learns it from this tick's packet
+    rig.run(2.0, peer_status=PEER_ENGAGED)
+    assert all(not a.stream and not a.commands for t, a in rig.log if t >= t_disarm)
+    assert not clean_end(rig.sup.reason)
+    assert all(clean_end(r) for r in ("", MISSION_COMPLETE, STOPPED, PEER_HANDED_BACK))
+
+
+def test_a_disarm_while_switching_or_during_the_take_off_hands_back() -> None:
+    rig = Rig()
+    rig.ap.accept_offboard = False  # stays in SWITCHING
+    rig.run(PRE_S + 0.2)
+    assert rig.sup.phase == Phase.SWITCHING
+    rig.ap.armed = False
+    rig.run(0.02)
+    assert rig.sup.phase == Phase.HANDED_BACK and rig.sup.reason == DISARMED
+    rig = Rig()  # accepted take-off, then the autopilot disarms (ArduCopter: no climb within DISARM_DELAY)
+    climbing = dict(takeoff_requested=True, takeoff_problem="climbing to 2.5 m", height_problem="too low")
+    rig.run(1.0, takeoff_accepted=True, **climbing)
+    assert rig.sup.phase == Phase.STREAMING and rig.ap.armed
+    rig.ap.armed = False
+    rig.run(0.02, takeoff_accepted=True, **climbing)
+    assert rig.sup.phase == Phase.HANDED_BACK and rig.sup.reason == DISARMED
+    assert rig.commands(CMD_ARM, since_s=1.0) == []  # not armed again: the take-off ended
+
+
+def test_without_the_pre_stream_nothing_is_sent_before_the_switch() -> None:
+    """ArduCopter (pre_stream False): no setpoint while it arms and climbs in GUIDED (where it would fly one)."""
+    rig = Rig(sup=OffboardSupervisor(PRE_S, RETRY_S, ATTEMPTS, pre_stream=False))
+    climbing = dict(takeoff_requested=True, takeoff_problem="climbing to 2.5 m", height_problem="too low")
+    rig.run(2.0, takeoff_accepted=True, **climbing)
+    assert rig.commands(CMD_ARM) and not any(a.stream for _, a in rig.log)
+    rig.run(2.0, takeoff_requested=True, takeoff_accepted=True)
+    assert rig.sup.phase == Phase.ENGAGED
+    first = next(t for t, a in rig.log if a.stream)
+    assert first >= rig.commands(CMD_OFFBOARD)[0]  # the first setpoint goes with the switch

@@ -55,16 +55,26 @@ def write_parm(path: Path, params: dict[str, float]) -> Path:
 
 
 def start_arducopter(
-    binary: Path, instance: int, folder: Path, home: tuple[float, float, float], parms: list[Path], sysid: int
+    binary: Path,
+    instance: int,
+    folder: Path,
+    home: tuple[float, float, float],
+    parms: list[Path],
+    sysid: int,
+    model: str = "JSON",
+    extra_args: tuple[str, ...] = (),
 ) -> subprocess.Popen[bytes]:
-    """Start ``arducopter --model JSON -I instance`` in ``folder`` (created empty), its output to arducopter.log."""
+    """Start ``arducopter --model MODEL -I instance`` in ``folder`` (created empty), its output to arducopter.log.
+
+    ``model`` "JSON": the plant's physics; "+" (or any of ArduPilot's own frames): SITL's built-in physics, as a
+    reference vehicle. ``extra_args``: e.g. ``--serial5=sim:vicon:`` (SITL's simulated motion capture)."""
     folder.mkdir(parents=True, exist_ok=False)
     id_parm = write_parm(folder / "ID.parm", {"MAV_SYSID": sysid})
     root = binary.parents[3]  # <checkout>/build/sitl/bin/arducopter
     defaults = ",".join(str(p) for p in [root / COPTER_DEFAULTS, *parms, id_parm])
     lat, lon, alt = home
-    argv = [str(binary), "--model", "JSON", "-I", str(instance), "-w", "--serial0", "tcp:0", "--defaults", defaults,
-            "--home", f"{lat:.9f},{lon:.9f},{alt:.3f},0"]  # fmt: skip
+    argv = [str(binary), "--model", model, "-I", str(instance), "-w", "--serial0", "tcp:0", "--defaults", defaults,
+            "--home", f"{lat:.9f},{lon:.9f},{alt:.3f},0", *extra_args]  # fmt: skip
     with (folder / "arducopter.log").open("wb") as out:
         return subprocess.Popen(argv, cwd=folder, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
                                 start_new_session=True)  # fmt: skip

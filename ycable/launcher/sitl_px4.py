@@ -33,6 +33,7 @@ from pathlib import Path
 
 from pymavlink import mavutil
 
+from flightstack.offboard_supervisor import MISSION_COMPLETE
 from ground.config_file import CONFIG_DIR
 from ground.mocap_config import load_mocap
 from ground.offboard_config import load_offboard
@@ -75,7 +76,6 @@ READY_TIMEOUT_S = 120.0  # boot, the simulator connection, EKF2's GPS checks (wa
 START_MARGIN_S = 60.0  # arming, take-off, the switch to OFFBOARD (wall clock, before the mission)
 FRAMES = ("mocap", "gps")  # the plant as the lab's motion capture (one shared frame), or GPS only
 PARAM_TOLERANCE = 1e-4  # float32 storage of a value we set: relative
-MISSION_COMPLETE = "mission complete"  # a controller's handed_back_because when the mission was flown
 
 
 @dataclass

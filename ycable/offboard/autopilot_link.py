@@ -61,6 +61,7 @@ class AutopilotLink:
         event: Event,
         on_statustext: Callable[[int, str], None],
         on_release_ack: Callable[[bool, int], None],
+        takeoff: bool = False,
     ) -> None:
         self.vehicle_id = vehicle_id
         self.url = url
@@ -71,6 +72,7 @@ class AutopilotLink:
         self.event = event
         self.on_statustext = on_statustext
         self.on_release_ack = on_release_ack
+        self.takeoff = takeoff  # ArduCopter: arm in GUIDED, the one mode its NAV_TAKEOFF works in
         self.target: tuple[int, int] | None = None  # the autopilot's (system, component)
         self.armed = False
         self.custom_mode = 0
@@ -272,6 +274,9 @@ class AutopilotLink:
         """The supervisor's command: arm, switch to our mode, or hand back to the autopilot's hold."""
         assert self.target is not None
         if cmd == CMD_ARM:
+            if self.takeoff and self.dialect.name == "ardupilot":  # processed in order: GUIDED, then the arming
+                self.send(ap.command_long(*self.target, M.MAV_CMD_DO_SET_MODE, self.dialect.guided_params()))
+                self._last_mode_cmd = "guided"
             msg = ap.command_long(*self.target, M.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
         elif cmd == CMD_TAKEOFF:
             if not math.isfinite(self.home_alt_amsl_m):
@@ -339,6 +344,11 @@ class AutopilotLink:
 
     def request_intervals(self) -> None:
         assert self.target is not None
+        # HEARTBEAT faster than its stock 1 Hz: it carries armed and mode, so a disarm or a failsafe's mode
+        # change ends our control within 1 / autopilot_heartbeat_hz (PX4 and ArduPilot both take the interval)
+        heartbeat_us = 1e6 / self.ocfg.autopilot_heartbeat_hz
+        self.send(ap.command_long(*self.target, M.MAV_CMD_SET_MESSAGE_INTERVAL, (0.0, heartbeat_us)))
+        self.counts["interval_requests"] += 1
         for name, hz in self.ocfg.stream_rates_hz:
             msg_id = getattr(M, f"MAVLINK_MSG_ID_{name}")
             self.send(ap.command_long(*self.target, M.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz)))

@@ -34,7 +34,7 @@ from flightstack.autopilot_checks import check
 from flightstack.autopilot_response import AutopilotResponse
 from flightstack.frame import FormationFrame, formation_size_range, gate_length_m
 from flightstack.mission_clock import MissionClock
-from flightstack.offboard_supervisor import Inputs, OffboardSupervisor, Phase
+from flightstack.offboard_supervisor import MISSION_COMPLETE, Inputs, OffboardSupervisor, Phase
 from flightstack.telemetry_monitor import TelemetryMonitor
 from flightstack.trajectory import Trajectory
 from flightstack.vehicle import FlightStack, Measurements
@@ -77,11 +77,6 @@ class VehicleController:
     def __init__(self, opts: VehicleOptions, cfgs: RunConfigs, ocfg: OffboardConfig, out_dir: Path) -> None:
         if opts.autopilot not in ap.AUTOPILOT_IDS:
             raise ValueError(f"--autopilot must be one of {', '.join(ap.AUTOPILOT_IDS)}, got {opts.autopilot!r}")
-        if opts.takeoff and opts.autopilot != "px4":
-            raise ValueError(
-                "--takeoff is PX4's AUTO.TAKEOFF; ArduPilot takes off in GUIDED with a position "
-                "estimate: take off from the ground station, then start without --takeoff"
-            )
         self.opts = opts
         self.vehicle_id = vid = opts.instance + 1
         self.dialect = ap.Dialect(opts.autopilot, ocfg.ardupilot_hold_mode)
@@ -109,7 +104,8 @@ class VehicleController:
                                     o.min_rate_fraction, o.max_position_jump_m, o.max_bad_samples)  # fmt: skip
         self.frame = self._make_frame(vid, ocfg, reference, cfgs)
         self.tel.frame = self.frame  # the one place positions are mapped into the formation frame: tel.fill
-        self.sup = OffboardSupervisor(ocfg.pre_offboard_stream_s, ocfg.mode_retry_s, ocfg.mode_attempts)
+        self.sup = OffboardSupervisor(ocfg.pre_offboard_stream_s, ocfg.mode_retry_s, ocfg.mode_attempts,
+                                       self.dialect.streams_before_switch)  # fmt: skip
         self.recorder = Recorder(out_dir, vid)
         self.sp = AttitudeSetpoint()  # filled in place by attitude_setpoint() each tick, shown to the GCS
         self.ap: AutopilotLink | None = None
@@ -128,7 +124,7 @@ class VehicleController:
             sysid = opts.target_system or cfgs.sitl.system_ids[opts.instance]
             self.ap = AutopilotLink(vid, opts.vehicle_url, self.dialect, sysid, ocfg, self.tel,
                                     out_dir / f"offboard{vid}_vehicle.tlog", self._event, self._on_autopilot_text,
-                                    self._on_release_ack)  # fmt: skip
+                                    self._on_release_ack, takeoff=opts.takeoff)  # fmt: skip
             if opts.gcs_url is not None:
                 self.gcs = GcsHooks(vid, opts.gcs_url, self.fs, self.sp, self.settings, sysid,
                                     dict(cfgs.sitl.gcs_streams_hz), self._release_payload,
@@ -214,7 +210,7 @@ class VehicleController:
         inp.autopilot_offboard = self.link.offboard
         inp.arm_requested = s.arm_requested
         if self.mission is not None and self.opts.exit_at_end and self.mission.finished(now_s):
-            s.stop("mission complete")
+            s.stop(MISSION_COMPLETE)
         inp.stop_requested = s.stop_reason
         return inp
 

@@ -32,7 +32,7 @@ import numpy as np
 from pymavlink import mavutil
 
 from flightstack import laws
-from flightstack.offboard_supervisor import Phase
+from flightstack.offboard_supervisor import MISSION_COMPLETE, Phase
 from flightstack.trajectory import Trajectory
 from ground.config_file import ConfigError
 from ground.geodesy import ned_from_geodetic
@@ -150,7 +150,7 @@ def fly(args: argparse.Namespace) -> dict[str, Any]:
               and abs(v.lpos.vz) < 0.2, TAKEOFF_TIMEOUT_S)  # fmt: skip
         log.info("both at take-off height: anchoring the reference at vehicle 1, streaming position targets")
         stats["mission"] = _mission(vs, cfgs, dialect, stats)
-        stats["handed_back_because"] = "mission complete"
+        stats["handed_back_because"] = MISSION_COMPLETE
     finally:
         for v in vs:
             v.command(M.MAV_CMD_DO_SET_MODE, *dialect.hold_params())

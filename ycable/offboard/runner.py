@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import time
 
-from flightstack.offboard_supervisor import CMD_HOLD, Phase
+from flightstack.offboard_supervisor import CMD_HOLD, STOPPED, Phase, clean_end
 from ground.offboard_config import OffboardConfig
 from ycable.offboard.controller import OffboardError, VehicleController
 
@@ -76,8 +76,12 @@ def run_controllers(
                 break  # a second Ctrl-C: leave now
             stopping_since = time.monotonic()
             for c in controllers:
-                c.settings.stop("stopped (Ctrl-C / SIGTERM)")
+                c.settings.stop(STOPPED)
             log.warning("stopping: handing the vehicles back to their hold")
+    for c in controllers:  # a vehicle handed back for a failure (a disarm, a failsafe, lost telemetry) is one
+        if not clean_end(c.sup.reason):
+            log.error("vehicle %d: the formation ended early: %s", c.vehicle_id, c.sup.reason)
+            code = 1
     return code
 
 

@@ -1,0 +1,149 @@
+"""Real ArduCopter SITL on its own physics as a reference vehicle: N instances, homes apart, one shared frame.
+
+What a user flying ``ycable offboard --autopilot ardupilot`` against ArduCopter SITL starts by hand, done by
+the tests and benches the same way each time. Instance K + i (``arducopter --model + -I K+i``) runs in
+``ardupilot_<i+1>/`` of the run folder with ArduPilot's SITL copter defaults, ``ID.parm`` (``MAV_SYSID``: this
+firmware's name; releases before 4.7 call it ``SYSID_THISMAV``) and ``--home`` its own home; MAVLink on
+SERIAL0, TCP 5760 + 10 (K + i). It is stopped by its own process group, never by name.
+
+The shared frame (``frame = "mocap"``): SITL's simulated motion capture (``--serial5=sim:vicon:``,
+libraries/SITL/SIM_Vicon.cpp) feeds each EKF3 as external navigation (``EK3_SRC1_*`` = 6, no GPS). SIM_Vicon
+reports the vehicle's true position about its *own* home; a lab's motion capture has one frame for all
+vehicles, so each instance's feed is shifted by its home's offset from vehicle 1's home (``SIM_VICON_GLIT_*``,
+an earth-frame offset SIM_Vicon adds to every sample) and every EKF's origin is set to vehicle 1's home
+(SET_GPS_GLOBAL_ORIGIN). Both local frames are then vehicle 1's home frame: ``[frame] source = "mocap"``.
+``frame = "gps"`` keeps ArduPilot's simulated GPS instead (each EKF its own origin).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pymavlink import mavutil
+
+from ground.geodesy import geodetic_from_ned, ned_from_geodetic
+from ycable.launcher import ardupilot_process as apx
+
+VICON_ARGS = ("--serial5=sim:vicon:",)
+VICON_NOISE_M = 0.001  # SIM_VICON_P_SD: a motion-capture system's position noise (1-sigma)
+READY_TIMEOUT_S = 90.0  # boot, EKF3 alignment on external navigation, the pre-arm checks (wall clock)
+
+
+@dataclass
+class ReferenceCopter:
+    """One running instance."""
+
+    index: int  # 0: vehicle 1
+    instance: int
+    sysid: int
+    home: tuple[float, float, float]  # lat deg, lon deg, alt m AMSL
+    folder: Path
+    proc: subprocess.Popen[bytes]
+
+    @property
+    def url(self) -> str:
+        return f"tcp:127.0.0.1:{apx.SERIAL0_BASE + 10 * self.instance}"
+
+
+def homes_apart(first: tuple[float, float, float], offsets_ne_m: list[tuple[float, float]]) -> list[tuple[float, ...]]:
+    """Homes at the given north/east offsets [m] from ``first`` (same altitude)."""
+    return [geodetic_from_ned(n, e, 0.0, *first) for n, e in offsets_ne_m]
+
+
+def frame_params(frame: str, home: tuple[float, float, float], home1: tuple[float, float, float]) -> dict[str, float]:
+    """ArduCopter parameters of the shared frame (module docstring) for a vehicle at ``home``."""
+    if frame == "gps":
+        return {}
+    if frame != "mocap":
+        raise ValueError(f"frame must be 'mocap' or 'gps', got {frame!r}")
+    n, e, d = ned_from_geodetic(*home, *home1)
+    return {
+        "GPS1_TYPE": 0, "VISO_TYPE": 1, "SERIAL5_PROTOCOL": 2,
+        "EK3_SRC1_POSXY": 6, "EK3_SRC1_VELXY": 6, "EK3_SRC1_POSZ": 6, "EK3_SRC1_VELZ": 6,
+        "SIM_VICON_GLIT_X": float(n), "SIM_VICON_GLIT_Y": float(e), "SIM_VICON_GLIT_Z": float(d),
+        "SIM_VICON_P_SD": VICON_NOISE_M,
+    }  # fmt: skip
+
+
+def start_reference_copters(
+    root: Path,
+    out_dir: Path,
+    homes: list[tuple[float, ...]],
+    first_instance: int,
+    sysids: list[int],
+    frame: str = "mocap",
+    params: dict[str, float] | None = None,
+) -> list[ReferenceCopter]:
+    """Start one instance per home, wait until each is ready to arm (its EKF origin set first in a mocap
+    frame); on any failure every instance started is stopped again. ``params``: more parameters for all."""
+    binary = apx.arducopter_binary(root)
+    home1 = tuple(homes[0])
+    copters: list[ReferenceCopter] = []
+    try:
+        for i, home in enumerate(homes):
+            h = (float(home[0]), float(home[1]), float(home[2]))
+            folder = out_dir / f"ardupilot_{i + 1}"
+            folder.mkdir(parents=True, exist_ok=True)
+            own = apx.write_parm(out_dir / f"reference_{i + 1}.parm", {**frame_params(frame, h, home1),
+                                                                     **(params or {})})  # type: ignore[arg-type]  # fmt: skip
+            proc = apx.start_arducopter(binary, first_instance + i, folder / "sitl", h, [own], sysids[i], model="+",
+                                        extra_args=VICON_ARGS if frame == "mocap" else ())  # fmt: skip
+            copters.append(ReferenceCopter(i, first_instance + i, sysids[i], h, folder / "sitl", proc))
+        for c in copters:
+            conn = apx.connect(c.instance)
+            try:
+                if frame == "mocap":
+                    set_origin(conn, c, home1)  # type: ignore[arg-type]
+                apx.wait_ready(conn, c.sysid, c.proc, READY_TIMEOUT_S)
+            finally:
+                conn.close()  # SERIAL0 takes one client: the controller's
+    except BaseException:
+        stop_reference_copters(copters)
+        raise
+    return copters
+
+
+def set_origin(conn: Any, c: ReferenceCopter, origin: tuple[float, float, float], timeout_s: float = 60.0) -> None:
+    """SET_GPS_GLOBAL_ORIGIN (and SYSTEM_TIME: without a GPS nothing else gives ArduPilot the time) until the EKF
+    echoes it in GPS_GLOBAL_ORIGIN; RuntimeError if the process exits, TimeoutError after ``timeout_s``."""
+    lat_e7, lon_e7, alt_mm = round(origin[0] * 1e7), round(origin[1] * 1e7), round(origin[2] * 1e3)
+    deadline = time.monotonic() + timeout_s
+    next_send = 0.0
+    while True:
+        if c.proc.poll() is not None:
+            raise RuntimeError(f"arducopter (system {c.sysid}) exited with {c.proc.returncode}")
+        now = time.monotonic()
+        if now > deadline:
+            raise TimeoutError(f"ArduCopter system {c.sysid} did not take the EKF origin in {timeout_s:g} s")
+        if now >= next_send:
+            conn.mav.system_time_send(int(time.time() * 1e6), 0)
+            conn.mav.set_gps_global_origin_send(c.sysid, lat_e7, lon_e7, alt_mm, 0)
+            next_send = now + 0.5
+        m = conn.recv_match(type="GPS_GLOBAL_ORIGIN", blocking=True, timeout=0.1)
+        if m is not None and m.get_srcSystem() == c.sysid and abs(m.latitude - lat_e7) <= 1:
+            return
+
+
+def stop_reference_copters(copters: list[ReferenceCopter]) -> None:
+    """Each instance by its own process group (SIGTERM, then SIGKILL)."""
+    for c in copters:
+        apx.stop_arducopter(c.proc)
+
+
+def instance_ports_free(first_instance: int, n: int) -> bool:
+    """Are the SERIAL0 ports of instances ``first_instance`` .. + n - 1 free (nobody else's SITL there)?"""
+    from ycable.launcher.children import port_free
+
+    return all(port_free(apx.SERIAL0_BASE + 10 * (first_instance + i)) for i in range(n))
+
+
+def dataflash_logs(c: ReferenceCopter) -> list[Path]:
+    """The instance's dataflash logs, oldest first."""
+    return sorted((c.folder / "logs").glob("*.BIN"))
+
+
+MAV_MODE_ARMED = mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
