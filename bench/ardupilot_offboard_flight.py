@@ -96,7 +96,7 @@ def setpoints_after_disarm(tlog: Path, sysid: int) -> dict[str, float]:
             if t_disarmed is not None:
                 after += 1
     return {"first_disarmed_heartbeat_wall_s": t_disarmed or float("nan"), "setpoints_after_it": after,
-            "last_setpoint_after_it_s": (last_sp - t_disarmed) if (t_disarmed and last_sp) else float("nan")}  # fmt: skip
+            "last_setpoint_wall_s": last_sp or float("nan")}  # fmt: skip
 
 
 def main() -> int:
@@ -166,10 +166,14 @@ def main() -> int:
             holds.append(truth.hold_after(tr, float(engaged[-1, 0]), HOLD_WATCH_S - 1.0))
     figures["hold_after_hand_back"] = holds
     if args.disarm_at is not None:
-        figures["disarm"] = setpoints_after_disarm(args.out / "offboard1_vehicle.tlog", 1)
-    np_free = {k: v for k, v in figures.items()}
-    (args.out / "figures.json").write_text(json.dumps(np_free, indent=2, default=float))
-    print(json.dumps(np_free, indent=2, default=float))
+        d = setpoints_after_disarm(args.out / "offboard1_vehicle.tlog", 1)
+        sent = float(figures.get("disarm_sent_wall_s", float("nan")))  # type: ignore[arg-type]
+        d["disarm_to_heartbeat_s"] = d["first_disarmed_heartbeat_wall_s"] - sent  # the autopilot's report
+        d["disarm_to_last_setpoint_s"] = d["last_setpoint_wall_s"] - sent  # our control's end
+        figures["disarm"] = d
+    text = json.dumps(figures, indent=2, default=float)
+    (args.out / "figures.json").write_text(text)
+    print(text)
     return 0
 
 

@@ -125,8 +125,9 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
     hold = ap.integer("hold_mode", 0, 255)
     if hold not in ARDUPILOT_HOLD_MODES:
         names = ", ".join(f"{n} ({name})" for n, name in ARDUPILOT_HOLD_MODES.items())
-        raise ap.error("hold_mode", f"must be an ArduCopter mode that holds without a pilot: {names}; got {hold}, "
-                                    "which follows the sticks (LOITER 5, ALT_HOLD 2, POSHOLD 16) or does not hold")  # fmt: skip
+        raise ap.error("hold_mode", f"must be an ArduCopter mode that holds without a pilot: {names}; got "
+                                    f"{hold}, which follows the sticks (LOITER 5, ALT_HOLD 2, POSHOLD 16) or does "
+                                    "not hold")  # fmt: skip
     attempts = mode.integer("mode_attempts", 1, 100)
     bad = tel.integer("max_bad_samples", 1, 1000)
     cfg = OffboardConfig(

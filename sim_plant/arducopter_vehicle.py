@@ -2,21 +2,30 @@
 
 The same onboard controllers and telemetry as :class:`~sim_plant.px4_vehicle.Px4Vehicle`; what
 differs is what an offboard attitude controller meets on an ArduCopter (see the ArduPilot wiki,
-"Copter Commands in Guided Mode", and GCS_Mavlink/mode_guided):
+"Copter Commands in Guided Mode", and GCS_Mavlink/mode_guided), each checked against real ArduCopter
+SITL (4.7-dev) where noted:
 
 * HEARTBEAT ``autopilot`` = MAV_AUTOPILOT_ARDUPILOTMEGA, ``custom_mode`` = the mode number. Modes
-  here: LOITER (5, the boot mode: it holds where it is), BRAKE (17, holds too) and GUIDED_NOGPS (20),
-  set with MAV_CMD_DO_SET_MODE (param1 = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 = the number), any
-  time: ArduPilot has no proof-of-life rule.
-* SET_ATTITUDE_TARGET is taken only in GUIDED_NOGPS (ignored, not counted as rejected, in other
-  modes) and only with a quaternion of unit norm to within 1e-3.
+  here: GUIDED (4, the boot mode: the stand-in starts in the air, as a vehicle someone took off and left
+  holding in GUIDED), LOITER (5), BRAKE (17) and GUIDED_NOGPS (20), set with MAV_CMD_DO_SET_MODE (param1 =
+  MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 = the number), any time: ArduPilot has no proof-of-life rule.
+* GUIDED and BRAKE hold the position where they began. LOITER follows the pilot's sticks; with none (the
+  throttle stick low, as in SITL without RC) it descends at PILOT_SPEED_UP (2.5 m/s, PILOT_SPEED_DN being
+  0) while holding its horizontal position: real SITL fell at 2.44 m/s and hit the ground 3 s after a
+  hand-back to LOITER (issue 15). The stand-in has no ground: it sinks on.
+* SET_ATTITUDE_TARGET is taken in GUIDED_NOGPS and in GUIDED (where it switches GUIDED to attitude
+  control until the next mode change: real ArduCopter does, and a setpoint sent during a GUIDED take-off
+  ends it), only with a quaternion of unit norm to within 1e-3; ignored, not counted as rejected, in
+  other modes.
 * ``thrust``: with GUID_OPTIONS bit 3 (``guid_options & 8``) real collective thrust 0..1 of the
   maximum, as PX4; otherwise a climb-rate demand, 0.5 = hold altitude, 1 = climb at
   ``climb_up_m_s`` (WPNAV_SPEED_UP), 0 = descend at ``climb_down_m_s`` (WPNAV_SPEED_DN), flown by the
   vehicle's own vertical loop: ArduCopter's cascade (PSC_POSZ_P, PSC_VELZ_P defaults) on an altitude
   target moved at the demanded rate, plus the vehicle's disturbance estimate (its "I" term).
-* GUID_TIMEOUT (3 s): with no setpoint for that long in GUIDED_NOGPS the vehicle levels and holds its
+* GUID_TIMEOUT (3 s): with no setpoint for that long while flying them the vehicle levels and holds its
   altitude, and stays in the mode (it does not switch to a hold mode as PX4 does).
+* Not simulated: NAV_TAKEOFF and landing (the stand-in starts airborne and has no ground), hence no
+  landed auto-disarm either; real ArduCopter's are exercised by tests/test_ardupilot_offboard.py.
 """
 
 from __future__ import annotations
@@ -26,15 +35,17 @@ import math
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from mavlink_bridge.modes import COPTER_BRAKE, COPTER_GUIDED_NOGPS, COPTER_LOITER
+from mavlink_bridge.modes import COPTER_BRAKE, COPTER_GUIDED, COPTER_GUIDED_NOGPS, COPTER_LOITER
 from sim_plant.px4_vehicle import Px4Vehicle
 
 log = logging.getLogger(__name__)
 
 LOITER = COPTER_LOITER
 BRAKE = COPTER_BRAKE
+GUIDED = COPTER_GUIDED
 GUIDED_NOGPS = COPTER_GUIDED_NOGPS
-MODE_NAMES = {LOITER: "LOITER", BRAKE: "BRAKE", GUIDED_NOGPS: "GUIDED_NOGPS"}
+MODE_NAMES = {GUIDED: "GUIDED", LOITER: "LOITER", BRAKE: "BRAKE", GUIDED_NOGPS: "GUIDED_NOGPS"}
+PILOT_SPEED_UP_M_S = 2.5  # ArduCopter's default; PILOT_SPEED_DN 0 means "as PILOT_SPEED_UP": the stick-low descent
 GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST = 8  # bit 3: thrust is thrust, not a climb rate
 GUID_TIMEOUT_S = 3.0
 PSC_POSZ_P = 1.0  # ArduCopter's vertical position gain [1/s] (default)
@@ -49,9 +60,9 @@ class ArduCopterVehicle(Px4Vehicle):
     AUTOPILOT = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
     SENDS_ESTIMATOR_STATUS = False  # ArduPilot reports EKF_STATUS_REPORT; the accuracy comes from GPS_RAW_INT
     PARAMS_BYTEWISE = False  # ArduPilot sends the number itself (C cast)
-    BOOT_MODE = LOITER
+    BOOT_MODE = GUIDED
     OFFBOARD_MODE = GUIDED_NOGPS
-    HOLD_MODES = (LOITER, BRAKE)
+    HOLD_MODES = (GUIDED, LOITER, BRAKE)
     MODE_NAMES = MODE_NAMES
     # AC_AttitudeControl's structure and stock gains (sim_plant/ardupilot_attitude_control.py)
     ATTITUDE_CONTROL = "ardupilot"
@@ -67,6 +78,7 @@ class ArduCopterVehicle(Px4Vehicle):
         self.climb_down_m_s = climb_down_m_s
         self.z_target_m = 0.0  # the vertical loop's altitude target in the climb-rate meaning
         self.guid_timeouts = 0
+        self.guided_angle = False  # GUIDED took an attitude target: it flies them until the next mode change
 
     def autopilot_params(self) -> dict[str, tuple[float, int]]:
         """ArduCopter's: GUID_TIMEOUT, GUID_OPTIONS (this vehicle's) and MOT_THST_HOVER (its hover thrust)."""
@@ -82,11 +94,26 @@ class ArduCopterVehicle(Px4Vehicle):
 
     def _set_mode(self, custom_mode: int) -> None:
         if custom_mode == GUIDED_NOGPS and self.custom_mode != GUIDED_NOGPS:
-            self.z_target_m = float(self.ctl.xi[3])
-            self.sp_euler[:] = (0.0, 0.0, float(self.ctl.xi[0]))  # until the first setpoint: level, this yaw
-            self.sp_thrust = CLIMB_RATE_HOLD if not self.thrust_is_thrust else self.sp_thrust
-            self._sp_last_s = self.now_s
+            self._start_angle_control()
+        self.guided_angle = False  # any mode change: GUIDED starts in position hold
         super()._set_mode(custom_mode)
+
+    def _start_angle_control(self) -> None:
+        """Entering attitude control: level at this yaw, holding this altitude, until the first setpoint."""
+        self.z_target_m = float(self.ctl.xi[3])
+        self.sp_euler[:] = (0.0, 0.0, float(self.ctl.xi[0]))
+        self.sp_thrust = CLIMB_RATE_HOLD if not self.thrust_is_thrust else self.sp_thrust
+        self._sp_last_s = self.now_s
+
+    def _follows_setpoints(self) -> bool:
+        return self.custom_mode == GUIDED_NOGPS or (self.custom_mode == GUIDED and self.guided_angle)
+
+    def _hold(self) -> bool:
+        """GUIDED and BRAKE hold where they began; LOITER without a pilot sinks at the stick-low rate."""
+        ctl = self.ctl
+        ctl.hold_xi_dot[3] = PILOT_SPEED_UP_M_S if self.custom_mode == LOITER else 0.0  # NED: down
+        ctl.hold_xi[3] += ctl.hold_xi_dot[3] * ctl.dt_s
+        return ctl.hold()
 
     def _cmd_set_mode(self, p: list[float]) -> int:
         if not (math.isfinite(p[0]) and math.isfinite(p[1])):
@@ -100,16 +127,19 @@ class ArduCopterVehicle(Px4Vehicle):
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _on_set_attitude_target(self, m: mavlink.MAVLink_set_attitude_target_message) -> None:
-        if self.custom_mode != GUIDED_NOGPS:
+        if self.custom_mode not in (GUIDED, GUIDED_NOGPS):
             return  # ArduPilot takes attitude targets only in its guided modes
+        if self.custom_mode == GUIDED and not self.guided_angle:
+            self._start_angle_control()  # GUIDED switches to attitude control (mode_guided.cpp angle_control_start)
+            self.guided_angle = True
         super()._on_set_attitude_target(m)
 
     def _setpoint_acceptable(self, q_norm: float) -> bool:
         return abs(q_norm - 1.0) <= QUAT_UNIT_TOL
 
     def _check_offboard_loss(self) -> None:
-        """GUID_TIMEOUT: level out and hold altitude, stay in GUIDED_NOGPS (no mode change)."""
-        if self.custom_mode != GUIDED_NOGPS or self.now_s - self._sp_last_s <= GUID_TIMEOUT_S:
+        """GUID_TIMEOUT: level out and hold altitude, stay in the mode (no mode change)."""
+        if not self._follows_setpoints() or self.now_s - self._sp_last_s <= GUID_TIMEOUT_S:
             return
         if self.sp_euler[0] != 0.0 or self.sp_euler[1] != 0.0 or self.sp_thrust != CLIMB_RATE_HOLD:
             self.guid_timeouts += 1

@@ -94,6 +94,7 @@ class OnboardController:
         self.eta_dot = np.zeros(2)
         self.euler_dot = np.zeros(3)
         self.hold_xi = np.zeros(4)
+        self.hold_xi_dot = np.zeros(4)  # a hold that moves (ArduCopter's LOITER sinking without a pilot)
         self.ude_xi_rate0 = np.zeros(4)
         self.ude_xi_int = np.zeros(4)
         self.f_hat_xi = np.zeros(4)
@@ -128,6 +129,7 @@ class OnboardController:
         """Hold the current position and yaw (PX4 AUTO.LOITER: hold where the switch happened); the hold's
         attitude loop starts from the current attitude (it did not run while the autopilot's flew)."""
         self.hold_xi[:] = self.xi
+        self.hold_xi_dot[:] = 0.0
         self.cmd_filter[:, 0] = self.eta
         self.cmd_filter[:, 1] = 0.0
         self.ude_eta_rate0[:] = self.eta_dot
@@ -164,9 +166,9 @@ class OnboardController:
         return self._attitude(u_psi)
 
     def hold(self) -> bool:
-        """Hold ``hold_xi`` with the single-vehicle law; False if the mixer refused."""
+        """Hold ``hold_xi`` (moving at ``hold_xi_dot``) with the single-vehicle law; False if the mixer refused."""
         laws.tracking_term(
-            self._zero4, self.hold_xi, self._zero4, self.xi, self.xi_dot, self.kp_xi, self.kd_xi, self.u_t
+            self._zero4, self.hold_xi, self.hold_xi_dot, self.xi, self.xi_dot, self.kp_xi, self.kd_xi, self.u_t
         )
         laws.robust_input(
             True, self.xi_dot, self.ude_xi_rate0, self.ude_xi_int, self.t_xi, self.dt_s,

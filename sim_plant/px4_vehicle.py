@@ -249,13 +249,21 @@ class Px4Vehicle(ServerOwner):
         if not measured:
             self.stats["nan_rejects"] += 1
             return ctl.motors.copy()
-        if self.custom_mode == self.OFFBOARD_MODE:
+        if self._follows_setpoints():
             ok = ctl.fly_attitude(self.sp_euler, self._offboard_force_n())
         else:
-            ok = ctl.hold()
+            ok = self._hold()
         if not ok:  # the mixer left the motors untouched
             self.stats["nan_rejects"] += 1
         return ctl.motors.copy()
+
+    def _follows_setpoints(self) -> bool:
+        """The attitude controller flies the last SET_ATTITUDE_TARGET (PX4: in OFFBOARD)."""
+        return self.custom_mode == self.OFFBOARD_MODE
+
+    def _hold(self) -> bool:
+        """The hold modes: the position and yaw captured when the mode began."""
+        return self.ctl.hold()
 
     # --- commander ------------------------------------------------------------------------------------
     def _set_time(self, t_s: float) -> None:

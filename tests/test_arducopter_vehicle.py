@@ -18,8 +18,10 @@ from sim_plant.arducopter_vehicle import (
     BRAKE,
     GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST,
     GUID_TIMEOUT_S,
+    GUIDED,
     GUIDED_NOGPS,
     LOITER,
+    PILOT_SPEED_UP_M_S,
     ArduCopterVehicle,
 )
 
@@ -59,11 +61,11 @@ def guided(rig: Rig, thrust: float, q: tuple[float, float, float, float] = LEVEL
         rig.stream(i, quat_from_euler(phi, 0.0, 0.0) if both else q, thrust)
 
 
-def test_heartbeat_is_ardupilot_booting_in_loiter(rig: Rig) -> None:
+def test_heartbeat_is_ardupilot_booting_in_guided(rig: Rig) -> None:
     rig.service_only()
     hb = rig.clients[0].of_type("HEARTBEAT")[-1]
-    assert hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.custom_mode == LOITER
-    assert rig.vehicles[0].mode_name == "LOITER"
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.custom_mode == GUIDED
+    assert rig.vehicles[0].mode_name == "GUIDED"
 
 
 def test_mode_numbers_and_no_proof_of_life(rig: Rig) -> None:
@@ -78,9 +80,10 @@ def test_mode_numbers_and_no_proof_of_life(rig: Rig) -> None:
 def test_setpoints_only_in_guided_and_only_unit_quaternions(rig: Rig) -> None:
     rig.arm_all()
     c, v = rig.clients[0], rig.vehicles[0]
+    assert rig.set_mode(0, BRAKE) == mavlink.MAV_RESULT_ACCEPTED
     c.setpoint(LEVEL_Q, 0.5)
     rig.service_only()
-    assert v.stats["accepted_setpoints"] == 0 and v.stats["rejected_setpoints"] == 0  # LOITER: ignored
+    assert v.stats["accepted_setpoints"] == 0 and v.stats["rejected_setpoints"] == 0  # BRAKE: ignored
     assert rig.set_mode(0, GUIDED_NOGPS) == mavlink.MAV_RESULT_ACCEPTED
     c.setpoint((1.002, 0.0, 0.0, 0.0), 0.5)  # |q| off by 2e-3: ArduPilot refuses (PX4 would normalize)
     rig.service_only()
@@ -137,3 +140,32 @@ def test_the_guided_parameters_are_answered_as_ardupilot_encodes_them(thrust_rig
     assert got["GUID_TIMEOUT"] == pytest.approx(3.0)
     assert got["GUID_OPTIONS"] == GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST  # the number itself (C cast), not its bits
     assert 0.05 < got["MOT_THST_HOVER"] < 0.95
+
+
+def test_guided_flies_attitude_targets_as_real_arducopter_does(rig: Rig) -> None:
+    """Real ArduCopter flies SET_ATTITUDE_TARGET in GUIDED as in GUIDED_NOGPS (issue 15: the stand-in ignored
+    it): the first target switches GUIDED from its position hold to attitude control."""
+    rig.arm_all()
+    assert rig.vehicles[0].custom_mode == GUIDED and not rig.vehicles[0].guided_angle
+    phi = _trim_roll()
+    for i in (0, 1):
+        rig.stream(i, quat_from_euler(phi * (1 if i == 0 else -1), 0.0, 0.0), 0.5)
+    rig.run(1.0)
+    v = rig.vehicles[0]
+    assert v.guided_angle and v.stats["accepted_setpoints"] > 0
+    assert rig.plant.euler(0)[0] == pytest.approx(phi, abs=0.01)
+
+
+def test_loiter_without_a_pilot_sinks_and_brake_holds(rig: Rig) -> None:
+    """LOITER follows the throttle stick; with none it descends at PILOT_SPEED_UP (real SITL: 2.44 m/s, issue 15).
+    BRAKE holds its altitude."""
+    rig.arm_all()
+    for mode, want_down in ((BRAKE, 0.0), (LOITER, PILOT_SPEED_UP_M_S)):
+        for i in (0, 1):
+            assert rig.set_mode(i, mode) == mavlink.MAV_RESULT_ACCEPTED
+        # the hold's own loop (the project's, not ArduCopter's position controller) overshoots the ramp to 3 m/s
+        # in its first 4 s and settles by 8 s; real ArduCopter reached 2.44 m/s 3 s in (still accelerating)
+        rig.run(8.0)
+        z0 = rig.plant.pos_ned(0)[2]
+        rig.run(4.0)
+        assert (rig.plant.pos_ned(0)[2] - z0) / 4.0 == pytest.approx(want_down, abs=0.05), mode

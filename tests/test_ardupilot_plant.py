@@ -1,4 +1,4 @@
-"""Real ArduCopter SITL (4.x, ``--model JSON``) inside the Y-cable plant: ``ycable sitl --ardupilot --ardupilot-only``.
+"""Real ArduCopter SITL (``--model JSON``) inside the Y-cable plant: ``ycable sitl --ardupilot [--ardupilot-only]``.
 
 Skipped, with the reason, where no build is found: ``YCABLE_ARDUPILOT_DIR`` must name an ArduPilot checkout
 built with ``./waf configure --board sitl && ./waf copter``. Paced to the wall clock: about a minute and a
@@ -34,7 +34,8 @@ def test_two_arducopters_carry_the_payload_with_their_own_position_control(tmp_p
     in GUIDED, take off from their stands and fly their references; the payload hangs taut (no slack), the
     formation-size error after 10 s stays within 5 cm, and both dataflash logs are in the run folder;
     nothing is left running or bound."""
-    result = run_sitl_ardupilot("scenario1", tmp_path, ardupilot_dir(), duration_s=25.0, first_instance=FIRST)
+    result = run_sitl_ardupilot("scenario1", tmp_path, ardupilot_dir(), duration_s=25.0, first_instance=FIRST,
+                                ardupilot_only=True)  # fmt: skip
     t = result.col("t_s")
     err = np.abs(result.col("L_m") - result.col("L_d_m"))[t >= 10.0]
     # the baseline keeps its mission clock on the wall clock: a host that falls behind real time shortens the
@@ -45,6 +46,27 @@ def test_two_arducopters_carry_the_payload_with_their_own_position_control(tmp_p
     assert len(result.summary["dataflash_logs"]) >= 2  # type: ignore[arg-type]
     stats = json.loads((tmp_path / "plant_stats.json").read_text())
     assert all(s is not None for s in stats["stand_left_s"])
+    for i in (0, 1):
+        assert port_free(SERIAL0_BASE + 10 * (FIRST + i))
+        assert port_free(9002 + 10 * (FIRST + i), socket.SOCK_DGRAM)
+
+
+def test_ycable_offboard_on_two_arducopters_carries_the_payload(tmp_path: Path) -> None:
+    """The cooperative path: both EKFs on the plant's motion capture in one frame, the hook vehicle's gripper
+    closed at boot, GUIDED take-off from the stands, the formation in GUIDED_NOGPS under ``ycable offboard``,
+    BRAKE at the end. Against the plant's truth after 10 s: within 5 cm, no slack, all finite; both controllers
+    end cleanly (vehicle 1: the mission flown) and hand back to BRAKE; nothing is left running or bound."""
+    result = run_sitl_ardupilot("scenario1", tmp_path, ardupilot_dir(), duration_s=25.0, first_instance=FIRST)
+    t = result.col("t_s")
+    err = np.abs(result.col("L_m") - result.col("L_d_m"))[t >= 10.0]
+    assert t[-1] >= 20.0 and result.summary["all_finite"] and result.summary["slack_events"] == 0
+    assert err.max() <= 0.05, f"formation error {err.max():.3f} m"
+    assert result.summary["handed_back_because"] == ["mission complete", "peer handed its vehicle back"]
+    stats = [json.loads((tmp_path / f"offboard{i}_stats.json").read_text()) for i in (1, 2)]
+    assert [s["final_mode"] for s in stats] == ["BRAKE", "BRAKE"]
+    assert all(s["frame"]["engaged_on"]["source"] == "mocap" for s in stats)  # type: ignore[index]
+    plant = json.loads((tmp_path / "plant_stats.json").read_text())
+    assert plant["vehicles"][0]["gripper_grab_s"], "the launcher closed the hook vehicle's gripper"
     for i in (0, 1):
         assert port_free(SERIAL0_BASE + 10 * (FIRST + i))
         assert port_free(9002 + 10 * (FIRST + i), socket.SOCK_DGRAM)

@@ -224,10 +224,11 @@ def test_boundary_values_accepted(tmp_path: Path) -> None:
     assert load_offboard(variant(tmp_path, "setpoint_hz", "50.0")).setpoint_hz == 50.0
     assert load_offboard(variant(tmp_path, "pre_offboard_stream_s", "1.01")).pre_offboard_stream_s == 1.01
     assert load_offboard(variant(tmp_path, "thrust_meaning", '"thrust"')).ardupilot_thrust_meaning == "thrust"
-    assert load_offboard(variant(tmp_path, "hold_mode", "4")).ardupilot_hold_mode == 4  # GUIDED: holds its stopping point
+    assert load_offboard(variant(tmp_path, "hold_mode", "4")).ardupilot_hold_mode == 4  # GUIDED: its stopping point
 
 
-@pytest.mark.parametrize("mode", ["5", "2", "16", "0", "9", "20"])  # LOITER ALT_HOLD POSHOLD STABILIZE LAND GUIDED_NOGPS
+# LOITER, ALT_HOLD, POSHOLD, STABILIZE, LAND, GUIDED_NOGPS
+@pytest.mark.parametrize("mode", ["5", "2", "16", "0", "9", "20"])
 def test_a_hand_back_mode_that_follows_the_sticks_is_refused(tmp_path: Path, mode: str) -> None:
     """Real ArduCopter SITL without a pilot (throttle stick low) descended at 2.44 m/s in LOITER after the hand-back
     and hit the ground 3 s later (issue 15): only BRAKE and GUIDED hold without one; LAND lands; GUIDED_NOGPS is

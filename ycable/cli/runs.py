@@ -190,16 +190,15 @@ def _sitl_ardupilot(args: argparse.Namespace, setup: Setup) -> int:
             arducopter_binary(Path(root))
         except FileNotFoundError as exc:
             raise ValueError(str(exc)) from None
-        if not args.ardupilot_only:
-            raise ValueError("--ardupilot flies only the --ardupilot-only baseline so far: ycable offboard on "
-                             "ArduCopter in the plant is not done yet (issue 15)")  # fmt: skip
-    out_dir = prepare_out_dir(args.out, f"{setup.scenario.name}-ardupilot-only")
+    label = "ardupilot-only" if args.ardupilot_only else "ardupilot"
+    out_dir = prepare_out_dir(args.out, f"{setup.scenario.name}-{label}")
+    how = "ArduCopter's own position control" if args.ardupilot_only else "ycable offboard on top"
     eprint(f"sitl {setup.scenario.name} --ardupilot: plant as ArduPilot's JSON physics + 2 x ArduCopter {root}, "
-           f"ArduCopter's own position control; run folder {out_dir}")  # fmt: skip
+           f"{how}; run folder {out_dir}")  # fmt: skip
     try:
         result = run_sitl_ardupilot(args.scenario, out_dir, Path(root), duration_s=args.duration,
                                     config_dir=Path(args.config_dir) if args.config_dir else None,
-                                    speed=args.speed or 1.0)  # fmt: skip
+                                    speed=args.speed or 1.0, ardupilot_only=args.ardupilot_only)  # fmt: skip
     except SitlError as exc:
         eprint(f"error: {exc}")
         return EXIT_RUNTIME_ERROR
@@ -242,8 +241,8 @@ def register_sitl(sub: Any) -> None:
                    "GPS")  # fmt: skip
     p.add_argument("--ardupilot", nargs="?", const="", default=None, metavar="ARDUPILOT_DIR",
                    help="real ArduCopter SITL inside the plant (its JSON physics); ARDUPILOT_DIR is an ArduPilot "
-                   f"checkout built with `./waf copter` (default: ${ARDUPILOT_DIR_ENV}); with "
-                   "--ardupilot-only")  # fmt: skip
+                   f"checkout built with `./waf copter` (default: ${ARDUPILOT_DIR_ENV}), on the plant's motion "
+                   "capture, with `ycable offboard` on top")  # fmt: skip
     p.add_argument("--ardupilot-only", action="store_true",
                    help="with --ardupilot: each ArduCopter flies its reference with its own position control "
                    "(GUIDED), the baseline")  # fmt: skip

@@ -151,3 +151,36 @@ def read_param(conn: Any, sysid: int, name: str, timeout_s: float = 3.0) -> floa
             if pid.rstrip("\x00") == name:
                 return decode_param_value(float(m.param_value), int(m.param_type), bytewise=False)
     raise TimeoutError(f"ArduCopter system {sysid}: parameter {name} not read in {timeout_s:g} s")
+
+
+def close_gripper(conn: Any, sysid: int, timeout_s: float = 5.0) -> None:
+    """MAV_CMD_DO_GRIPPER grab until ACCEPTED: the payload loaded (ArduPilot boots its gripper servo at
+    GRIP_NEUTRAL, and a hook only opens on a release after a grab). RuntimeError if refused, TimeoutError."""
+    deadline = time.monotonic() + timeout_s
+    next_send = 0.0
+    while (now := time.monotonic()) < deadline:
+        if now >= next_send:
+            conn.mav.command_long_send(sysid, 1, mavutil.mavlink.MAV_CMD_DO_GRIPPER, 0, 1.0,
+                                       float(mavutil.mavlink.GRIPPER_ACTION_GRAB), 0, 0, 0, 0, 0)  # fmt: skip
+            next_send = now + 1.0
+        m = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.1)
+        if m is not None and m.get_srcSystem() == sysid and m.command == mavutil.mavlink.MAV_CMD_DO_GRIPPER:
+            if m.result != mavutil.mavlink.MAV_RESULT_ACCEPTED:
+                raise RuntimeError(f"ArduCopter system {sysid} refused the gripper grab (MAV_RESULT {m.result})")
+            return
+    raise TimeoutError(f"ArduCopter system {sysid}: no answer to the gripper grab in {timeout_s:g} s")
+
+
+def local_position(conn: Any, sysid: int, timeout_s: float = 5.0) -> tuple[float, float, float]:
+    """The EKF's LOCAL_POSITION_NED x, y, z [m] (asked for with MAV_CMD_REQUEST_MESSAGE); TimeoutError."""
+    deadline = time.monotonic() + timeout_s
+    next_send = 0.0
+    while (now := time.monotonic()) < deadline:
+        if now >= next_send:
+            msg_id = float(mavutil.mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+            conn.mav.command_long_send(sysid, 1, mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 0, msg_id, 0, 0, 0, 0, 0, 0)
+            next_send = now + 0.5
+        m = conn.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=0.1)
+        if m is not None and m.get_srcSystem() == sysid:
+            return float(m.x), float(m.y), float(m.z)
+    raise TimeoutError(f"ArduCopter system {sysid}: no LOCAL_POSITION_NED in {timeout_s:g} s")

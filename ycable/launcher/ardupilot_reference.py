@@ -23,10 +23,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pymavlink import mavutil
-
 from ground.geodesy import geodetic_from_ned, ned_from_geodetic
 from ycable.launcher import ardupilot_process as apx
+from ycable.launcher.children import port_free
 
 VICON_ARGS = ("--serial5=sim:vicon:",)
 VICON_NOISE_M = 0.001  # SIM_VICON_P_SD: a motion-capture system's position noise (1-sigma)
@@ -93,13 +92,15 @@ def start_reference_copters(
             proc = apx.start_arducopter(binary, first_instance + i, folder / "sitl", h, [own], sysids[i], model="+",
                                         extra_args=VICON_ARGS if frame == "mocap" else ())  # fmt: skip
             copters.append(ReferenceCopter(i, first_instance + i, sysids[i], h, folder / "sitl", proc))
-        for c in copters:
-            conn = apx.connect(c.instance)
-            try:
-                if frame == "mocap":
-                    set_origin(conn, c, home1)  # type: ignore[arg-type]
+        conns = [apx.connect(c.instance) for c in copters]
+        try:
+            if frame == "mocap":  # every origin before any EKF initialises: one set later moves its height datum
+                for c, conn in zip(copters, conns, strict=True):
+                    set_origin(conn, c.sysid, c.proc, home1)  # type: ignore[arg-type]
+            for c, conn in zip(copters, conns, strict=True):
                 apx.wait_ready(conn, c.sysid, c.proc, READY_TIMEOUT_S)
-            finally:
+        finally:
+            for conn in conns:
                 conn.close()  # SERIAL0 takes one client: the controller's
     except BaseException:
         stop_reference_copters(copters)
@@ -107,24 +108,26 @@ def start_reference_copters(
     return copters
 
 
-def set_origin(conn: Any, c: ReferenceCopter, origin: tuple[float, float, float], timeout_s: float = 60.0) -> None:
+def set_origin(
+    conn: Any, sysid: int, proc: subprocess.Popen[bytes], origin: tuple[float, float, float], timeout_s: float = 60.0
+) -> None:
     """SET_GPS_GLOBAL_ORIGIN (and SYSTEM_TIME: without a GPS nothing else gives ArduPilot the time) until the EKF
     echoes it in GPS_GLOBAL_ORIGIN; RuntimeError if the process exits, TimeoutError after ``timeout_s``."""
     lat_e7, lon_e7, alt_mm = round(origin[0] * 1e7), round(origin[1] * 1e7), round(origin[2] * 1e3)
     deadline = time.monotonic() + timeout_s
     next_send = 0.0
     while True:
-        if c.proc.poll() is not None:
-            raise RuntimeError(f"arducopter (system {c.sysid}) exited with {c.proc.returncode}")
+        if proc.poll() is not None:
+            raise RuntimeError(f"arducopter (system {sysid}) exited with {proc.returncode}")
         now = time.monotonic()
         if now > deadline:
-            raise TimeoutError(f"ArduCopter system {c.sysid} did not take the EKF origin in {timeout_s:g} s")
+            raise TimeoutError(f"ArduCopter system {sysid} did not take the EKF origin in {timeout_s:g} s")
         if now >= next_send:
             conn.mav.system_time_send(int(time.time() * 1e6), 0)
-            conn.mav.set_gps_global_origin_send(c.sysid, lat_e7, lon_e7, alt_mm, 0)
+            conn.mav.set_gps_global_origin_send(sysid, lat_e7, lon_e7, alt_mm, 0)
             next_send = now + 0.5
         m = conn.recv_match(type="GPS_GLOBAL_ORIGIN", blocking=True, timeout=0.1)
-        if m is not None and m.get_srcSystem() == c.sysid and abs(m.latitude - lat_e7) <= 1:
+        if m is not None and m.get_srcSystem() == sysid and abs(m.latitude - lat_e7) <= 1:
             return
 
 
@@ -136,14 +139,9 @@ def stop_reference_copters(copters: list[ReferenceCopter]) -> None:
 
 def instance_ports_free(first_instance: int, n: int) -> bool:
     """Are the SERIAL0 ports of instances ``first_instance`` .. + n - 1 free (nobody else's SITL there)?"""
-    from ycable.launcher.children import port_free
-
     return all(port_free(apx.SERIAL0_BASE + 10 * (first_instance + i)) for i in range(n))
 
 
 def dataflash_logs(c: ReferenceCopter) -> list[Path]:
     """The instance's dataflash logs, oldest first."""
     return sorted((c.folder / "logs").glob("*.BIN"))
-
-
-MAV_MODE_ARMED = mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
