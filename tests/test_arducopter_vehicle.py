@@ -49,7 +49,7 @@ def thrust_rig() -> Iterator[Rig]:
 
 
 def guided(rig: Rig, thrust: float, q: tuple[float, float, float, float] = LEVEL_Q, both: bool = False) -> None:
-    """Arm both (LOITER), switch vehicle 1 (``both``: and 2) to GUIDED_NOGPS at once (no proof of life), stream.
+    """Arm both (in GUIDED, the boot mode), switch vehicle 1 (``both``: and 2) to GUIDED_NOGPS at once, stream.
 
     With ``both`` each vehicle leans against its upper cable's pull (vehicle 2 mirrored), so the
     pair moves together (one vehicle climbing alone would soon stretch the Y cable to its length).

@@ -21,6 +21,7 @@ import pytest
 from pymavlink import mavutil
 
 from ground.geodesy import ned_from_geodetic
+from sim_plant.arducopter_vehicle import PILOT_SPEED_UP_M_S
 from ycable.launcher import ardupilot_process as apx
 from ycable.launcher import ardupilot_reference as ref
 from ycable.launcher.children import port_free
@@ -121,3 +122,97 @@ def test_a_disarm_mid_mission_ends_the_formation_within_one_setpoint_period(tmp_
     assert f["handed_back_because"][0] == "the autopilot disarmed"  # type: ignore[index]
     assert f["final_mode"][1] == "BRAKE"  # type: ignore[index]
     assert f["mission_flown_s"] < 12.0  # type: ignore[operator]
+
+
+def _heartbeat(conn: object, sysid: int, timeout_s: float = 5.0) -> object:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)  # type: ignore[attr-defined]
+        if m is not None and m.get_srcSystem() == sysid:
+            return m
+    raise TimeoutError("no HEARTBEAT")
+
+
+def _command(conn: object, sysid: int, command: int, *params: float) -> int:
+    p = [*params] + [0.0] * (7 - len(params))
+    conn.mav.command_long_send(sysid, 1, command, 0, *p)  # type: ignore[attr-defined]
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        m = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.5)  # type: ignore[attr-defined]
+        if m is not None and m.get_srcSystem() == sysid and m.command == command:
+            return int(m.result)
+    raise TimeoutError(f"no COMMAND_ACK for {command}")
+
+
+def test_what_the_stand_in_copies_from_real_arducopter(reference_pair: list[ref.ReferenceCopter]) -> None:
+    """The stand-in's (sim_plant/arducopter_vehicle.py) pilot-free behaviours, measured on the real firmware:
+
+    * landed auto-disarm: armed in GUIDED on the ground with nothing asking it to climb, vehicle 1 disarms
+      itself after DISARM_DELAY (the issue's "disarmed 8.4 s in"); the stand-in has no ground, so none;
+    * LOITER without a pilot: vehicle 2, taken off in GUIDED to 4 m, switched to LOITER, sinks: the
+      stand-in sinks at PILOT_SPEED_UP (2.5 m/s, PILOT_SPEED_DN 0); real, averaged from 0.5 s to 1.5 s after
+      the switch (its vertical acceleration limit shapes the start), within 0.5 m/s of that;
+    * GUIDED takes SET_ATTITUDE_TARGET: a 10 degree roll target in GUIDED is flown (the stand-in now does too).
+    """
+    m = mavutil.mavlink
+    v1, v2 = reference_pair
+    c1, c2 = apx.connect(v1.instance), apx.connect(v2.instance)
+    try:
+        for c, v in ((c1, v1), (c2, v2)):
+            c.mav.request_data_stream_send(v.sysid, 1, m.MAV_DATA_STREAM_ALL, 20, 1)
+        delay_s = apx.read_param(c1, v1.sysid, "DISARM_DELAY")
+        assert _command(c1, v1.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == m.MAV_RESULT_ACCEPTED
+        assert _command(c1, v1.sysid, m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == m.MAV_RESULT_ACCEPTED
+        t_armed = time.monotonic()
+        # vehicle 2 meanwhile: GUIDED take-off to 4 m
+        assert _command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == m.MAV_RESULT_ACCEPTED
+        assert _command(c2, v2.sysid, m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == m.MAV_RESULT_ACCEPTED
+        assert _command(c2, v2.sysid, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 4.0) == m.MAV_RESULT_ACCEPTED
+        disarmed_after = None
+        while time.monotonic() - t_armed < delay_s + 10.0:
+            hb = _heartbeat(c1, v1.sysid)
+            if not hb.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED:  # type: ignore[attr-defined]
+                disarmed_after = time.monotonic() - t_armed
+                break
+        assert disarmed_after is not None, "vehicle 1 never disarmed itself on the ground"
+        assert abs(disarmed_after - delay_s) <= 1.5, (disarmed_after, delay_s)
+        z = None
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:
+            p = c2.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1.0)
+            if p is not None and p.get_srcSystem() == v2.sysid and p.z < -3.8:
+                z = p.z
+                break
+        assert z is not None, "vehicle 2 did not reach 4 m"
+        time.sleep(2.0)
+        assert _command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 5.0) == m.MAV_RESULT_ACCEPTED  # LOITER
+        t_loiter = time.monotonic()
+        samples = []
+        while time.monotonic() - t_loiter < 1.6:
+            p = c2.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1.0)
+            if p is not None and p.get_srcSystem() == v2.sysid:
+                samples.append((time.monotonic() - t_loiter, p.z))
+        late = [(t, zz) for t, zz in samples if 0.5 <= t <= 1.5]
+        rate = (late[-1][1] - late[0][1]) / (late[-1][0] - late[0][0])
+        print(
+            f"landed auto-disarm after {disarmed_after:.2f} s (DISARM_DELAY {delay_s:g} s); LOITER without a "
+            f"pilot sinks at {rate:.2f} m/s (0.5-1.5 s after the switch; the stand-in: {PILOT_SPEED_UP_M_S:g})"
+        )
+        assert abs(rate - PILOT_SPEED_UP_M_S) <= 0.5
+        # GUIDED flies attitude targets: back to GUIDED, then a 10 degree roll target at hover climb rate
+        assert _command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == m.MAV_RESULT_ACCEPTED
+        q = (math.cos(math.radians(5.0)), math.sin(math.radians(5.0)), 0.0, 0.0)
+        rolls = []
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.5:
+            c2.mav.set_attitude_target_send(0, v2.sysid, 1, 7, q, 0, 0, 0, 0.5)
+            a = c2.recv_match(type="ATTITUDE", blocking=True, timeout=0.05)
+            if a is not None and a.get_srcSystem() == v2.sysid and time.monotonic() - t0 > 1.0:
+                rolls.append(math.degrees(a.roll))
+        hb = _heartbeat(c2, v2.sysid)
+        mean_roll = sum(rolls) / len(rolls) if rolls else math.nan
+        assert hb.custom_mode == 4 and abs(mean_roll - 10.0) < 2.0, rolls  # type: ignore[attr-defined]
+        _command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 17.0)  # BRAKE before the instances are stopped
+    finally:
+        c1.close()
+        c2.close()

@@ -56,7 +56,11 @@ def test_ycable_offboard_on_two_arducopters_carries_the_payload(tmp_path: Path) 
     closed at boot, GUIDED take-off from the stands, the formation in GUIDED_NOGPS under ``ycable offboard``,
     BRAKE at the end. Against the plant's truth after 10 s: within 5 cm, no slack, all finite; both controllers
     end cleanly (vehicle 1: the mission flown) and hand back to BRAKE; nothing is left running or bound."""
-    result = run_sitl_ardupilot("scenario1", tmp_path, ardupilot_dir(), duration_s=25.0, first_instance=FIRST)
+    # at 0.6 x real time: at 1.0 the plant (1000 Hz lockstep with two ArduCopters, beside two controllers at
+    # 100 Hz, on 2 cores) fell up to 1.2 s behind the wall clock twice in three runs, ArduCopter's telemetry in
+    # wall time dropped below 60 % of its rate and the controllers rightly handed back
+    result = run_sitl_ardupilot("scenario1", tmp_path, ardupilot_dir(), duration_s=25.0, first_instance=FIRST,
+                                speed=0.6)  # fmt: skip
     t = result.col("t_s")
     err = np.abs(result.col("L_m") - result.col("L_d_m"))[t >= 10.0]
     assert t[-1] >= 20.0 and result.summary["all_finite"] and result.summary["slack_events"] == 0

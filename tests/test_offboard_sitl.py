@@ -159,12 +159,13 @@ def test_ardupilot_climb_rate_path_flies_the_climb_within_the_formation_error(ar
     assert settled < 0.005
     assert s["handed_back_because"] == ["mission complete", "peer handed its vehicle back"], s["max_loop_late_wall_s"]
     plant = json.loads((ardupilot_dir / "plant_stats.json").read_text())
-    assert [v["mode"] for v in plant["vehicles"]] == ["LOITER", "LOITER"]
+    assert [v["mode"] for v in plant["vehicles"]] == ["BRAKE", "BRAKE"]  # the hold without a pilot (issue 15)
     assert all(v["rejected_setpoints"] == 0 for v in plant["vehicles"])
 
 
 def test_ardupilot_dialect_on_the_wire(ardupilot_dir: Path) -> None:
-    """GUIDED_NOGPS and LOITER by number, climb-rate thrust around 0.5, the autopilot seen as ArduPilot."""
+    """GUIDED_NOGPS and BRAKE by number, climb-rate thrust around 0.5, the autopilot seen as ArduPilot; no
+    setpoint before the switch (in GUIDED, where the stand-in boots, ArduCopter would fly it)."""
     M = mavutil.mavlink
     mlog = mavutil.mavlink_connection(str(ardupilot_dir / "offboard1_vehicle.tlog"))
     modes: list[float] = []
@@ -175,11 +176,12 @@ def test_ardupilot_dialect_on_the_wire(ardupilot_dir: Path) -> None:
         if kind == "COMMAND_LONG" and m.command == M.MAV_CMD_DO_SET_MODE:
             modes.append(m.param2)
         elif kind == "SET_ATTITUDE_TARGET":
+            assert modes, "a setpoint before DO_SET_MODE GUIDED_NOGPS"
             thrust.append(m.thrust)
         elif kind == "HEARTBEAT" and m.type == M.MAV_TYPE_QUADROTOR:
             autopilots.add(m.autopilot)
     assert autopilots == {M.MAV_AUTOPILOT_ARDUPILOTMEGA}
-    assert modes[0] == 20 and modes[-1] == 5  # GUIDED_NOGPS, then back to LOITER
+    assert modes[0] == 20 and modes[-1] == 17  # GUIDED_NOGPS, then back to BRAKE
     th = np.array(thrust)
     assert np.all((th >= 0) & (th <= 1))
     assert abs(np.median(th) - 0.5) < 0.05  # mostly "hold altitude" or a gentle climb

@@ -82,8 +82,9 @@ def cmd_sitl(args: argparse.Namespace) -> int:
 
     with user_input():
         setup = load_setup(args)
-        if args.speed is not None and not (args.realtime or args.offboard):
-            raise ValueError("--speed needs --realtime or --offboard")
+        real_autopilot = args.px4 is not None or args.px4_only or args.ardupilot is not None or args.ardupilot_only
+        if args.speed is not None and not (args.realtime or args.offboard or real_autopilot):
+            raise ValueError("--speed needs --realtime, --offboard, --px4 or --ardupilot")
         if args.autopilot != "px4" and not args.offboard:
             raise ValueError("--autopilot needs --offboard")
         if args.offboard and (args.realtime or args.no_ude or args.epsilon is not None):
@@ -214,7 +215,8 @@ def register_sitl(sub: Any) -> None:
     p.add_argument("--epsilon", type=positive_float, metavar="E", help="UDE parameter epsilon (T = epsilon T*)")
     p.add_argument("--realtime", action="store_true", help="pace simulated time to the wall clock")
     p.add_argument("--speed", type=positive_float, metavar="X",
-                   help="real-time speed factor (with --realtime or --offboard)")  # fmt: skip
+                   help="real-time speed factor (with --realtime, --offboard, --px4 or --ardupilot; below 1 where "
+                   "the host cannot keep up)")  # fmt: skip
     p.add_argument("--offboard", action="store_true",
                    help="the drop-in path: plant in vehicle mode (PX4-like MAVLink vehicles) + one `ycable offboard` "
                    "per vehicle, in real time")  # fmt: skip

@@ -94,9 +94,8 @@ def start_reference_copters(
             copters.append(ReferenceCopter(i, first_instance + i, sysids[i], h, folder / "sitl", proc))
         conns = [apx.connect(c.instance) for c in copters]
         try:
-            if frame == "mocap":  # every origin before any EKF initialises: one set later moves its height datum
-                for c, conn in zip(copters, conns, strict=True):
-                    set_origin(conn, c.sysid, c.proc, home1)  # type: ignore[arg-type]
+            if frame == "mocap":
+                set_origins(conns, [c.sysid for c in copters], [c.proc for c in copters], home1)  # type: ignore[arg-type]
             for c, conn in zip(copters, conns, strict=True):
                 apx.wait_ready(conn, c.sysid, c.proc, READY_TIMEOUT_S)
         finally:
@@ -108,27 +107,38 @@ def start_reference_copters(
     return copters
 
 
-def set_origin(
-    conn: Any, sysid: int, proc: subprocess.Popen[bytes], origin: tuple[float, float, float], timeout_s: float = 60.0
-) -> None:
-    """SET_GPS_GLOBAL_ORIGIN (and SYSTEM_TIME: without a GPS nothing else gives ArduPilot the time) until the EKF
-    echoes it in GPS_GLOBAL_ORIGIN; RuntimeError if the process exits, TimeoutError after ``timeout_s``."""
+def set_origins(
+    conns: list[Any], sysids: list[int], procs: list[subprocess.Popen[bytes]], origin: tuple[float, float, float],
+    timeout_s: float = 60.0,
+) -> None:  # fmt: skip
+    """SET_GPS_GLOBAL_ORIGIN to every instance at once (and SYSTEM_TIME: without a GPS nothing else gives
+    ArduPilot the time), every 0.5 s until each EKF echoes it in GPS_GLOBAL_ORIGIN. All together: an EKF that
+    initialises on the motion capture before its origin arrives kept a height datum 1 m off (its stand) in
+    one of three plant boots when they were set one after the other. RuntimeError if a process exits,
+    TimeoutError after ``timeout_s``."""
     lat_e7, lon_e7, alt_mm = round(origin[0] * 1e7), round(origin[1] * 1e7), round(origin[2] * 1e3)
     deadline = time.monotonic() + timeout_s
     next_send = 0.0
-    while True:
-        if proc.poll() is not None:
-            raise RuntimeError(f"arducopter (system {sysid}) exited with {proc.returncode}")
+    done: set[int] = set()
+    while len(done) < len(conns):
+        for sysid, proc in zip(sysids, procs, strict=True):
+            if proc.poll() is not None:
+                raise RuntimeError(f"arducopter (system {sysid}) exited with {proc.returncode}")
         now = time.monotonic()
         if now > deadline:
-            raise TimeoutError(f"ArduCopter system {sysid} did not take the EKF origin in {timeout_s:g} s")
+            missing = [s for s in sysids if s not in done]
+            raise TimeoutError(f"ArduCopter system(s) {missing} did not take the EKF origin in {timeout_s:g} s")
         if now >= next_send:
-            conn.mav.system_time_send(int(time.time() * 1e6), 0)
-            conn.mav.set_gps_global_origin_send(sysid, lat_e7, lon_e7, alt_mm, 0)
+            for conn, sysid in zip(conns, sysids, strict=True):
+                if sysid not in done:
+                    conn.mav.system_time_send(int(time.time() * 1e6), 0)
+                    conn.mav.set_gps_global_origin_send(sysid, lat_e7, lon_e7, alt_mm, 0)
             next_send = now + 0.5
-        m = conn.recv_match(type="GPS_GLOBAL_ORIGIN", blocking=True, timeout=0.1)
-        if m is not None and m.get_srcSystem() == sysid and abs(m.latitude - lat_e7) <= 1:
-            return
+        for conn, sysid in zip(conns, sysids, strict=True):
+            m = conn.recv_match(type="GPS_GLOBAL_ORIGIN", blocking=False)
+            if m is not None and m.get_srcSystem() == sysid and abs(m.latitude - lat_e7) <= 1:
+                done.add(sysid)
+        time.sleep(0.01)
 
 
 def stop_reference_copters(copters: list[ReferenceCopter]) -> None:

@@ -36,7 +36,7 @@ from ground.offboard_config import load_offboard
 from ground.px4_sim_config import load_px4_sim
 from ground.runconfig import load_run_configs
 from ycable.launcher import ardupilot_process as apx
-from ycable.launcher.ardupilot_reference import VICON_ARGS, frame_params, set_origin
+from ycable.launcher.ardupilot_reference import VICON_ARGS, frame_params, set_origins
 from ycable.launcher.children import STOP_GRACE_S, SitlError, free_ports, offboard_argv, port_free, spawn, ycable_argv
 from ycable.launcher.offboard_result import offboard_result
 from ycable.launcher.sitl_px4 import (
@@ -168,17 +168,15 @@ def run_sitl_ardupilot(
 def _boot(run: Px4Run, params: dict[str, float], origin: tuple[float, ...], expect: list[np.ndarray] | None,
           hook_vehicle: int) -> list[float]:  # fmt: skip
     """Both instances ready, our airframe read back, the hook vehicle's gripper closed on the payload; returns
-    each one's seconds to ready. In the shared frame (``expect``: each vehicle's start in it) every EKF origin is
-    set first, before either EKF initialises (one set later moved that EKF's height datum by the 1 m of its
-    stand), and each EKF's position on its stand is checked against where the plant put it."""
+    each one's seconds to ready. In the shared frame (``expect``: each vehicle's start in it) the EKF origins are
+    set first, all at once, and each EKF's position on its stand is checked against where the plant put it."""
     k = run.first_instance
     conns, ready = [], []
     try:
         for i in (0, 1):
             conns.append(apx.connect(k + i))
         if expect is not None:
-            for i in (0, 1):
-                set_origin(conns[i], k + i + 1, run.px4[i][0], (origin[0], origin[1], origin[2]))
+            set_origins(conns, [k + 1, k + 2], [run.px4[i][0] for i in (0, 1)], (origin[0], origin[1], origin[2]))
         for i in (0, 1):
             ready.append(round(apx.wait_ready(conns[i], k + i + 1, run.px4[i][0], READY_TIMEOUT_S), 2))
         for i in (0, 1):
