@@ -2,15 +2,16 @@
 print the figures against the simulator's truth.
 
     YCABLE_ARDUPILOT_DIR=/path/to/ardupilot .venv/bin/python bench/ardupilot_offboard_flight.py --out DIR \
-        [--thrust-meaning climb_rate|thrust] [--duration S] [--disarm-at S]
+        [--thrust-meaning climb_rate|thrust] [--duration S] [--disarm-at S | --mode-change-at S [--mode N]]
 
 Two ``arducopter --model +`` instances, homes 1 m apart as scenario 1 places the vehicles, one shared frame
 (SITL's simulated motion capture: ycable/launcher/ardupilot_reference.py), default parameters otherwise
 (``GUID_OPTIONS`` 8 for the thrust meaning). One ``ycable offboard --takeoff --exit-at-end`` process flies
 both: GUIDED take-off, GUIDED_NOGPS formation, BRAKE at the end. ``--disarm-at S``: a second ground station
 on SERIAL1 force-disarms vehicle 1 S seconds into the mission (MAV_CMD_COMPONENT_ARM_DISARM, 21196), and the
-figures say how many setpoints reached the disarmed vehicle. Prints one JSON object; writes it to
-``DIR/figures.json``.
+figures say how many setpoints reached the disarmed vehicle. ``--mode-change-at S``: that ground station
+switches vehicle 1 to mode N (default LAND, 9), as an autopilot-side failsafe does. Prints one JSON object;
+writes it to ``DIR/figures.json``.
 """
 
 from __future__ import annotations
@@ -65,38 +66,41 @@ def wait_line(log: Path, pattern: str, proc: subprocess.Popen[bytes], timeout_s:
     return False
 
 
-def force_disarm(c: ref.ReferenceCopter) -> float:
-    """Force-disarm from a ground station on SERIAL1 (TCP 5762 + 10 N); the wall time it was sent."""
+def second_gcs_command(c: ref.ReferenceCopter, command: int, p1: float, p2: float) -> float:
+    """A command from a second ground station on SERIAL1 (TCP 5762 + 10 N); the wall time it was sent."""
     conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{apx.SERIAL0_BASE + 2 + 10 * c.instance}", source_system=250)
     try:
         t = time.time()
-        conn.mav.command_long_send(c.sysid, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0.0, FORCE_DISARM,
-                                   0, 0, 0, 0, 0)  # fmt: skip
+        conn.mav.command_long_send(c.sysid, 1, command, 0, p1, p2, 0, 0, 0, 0, 0)
         ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=3.0)
-        print(f"force disarm of system {c.sysid}: {ack}", file=sys.stderr)
+        print(f"command {command} to system {c.sysid}: {ack}", file=sys.stderr)
         return t
     finally:
         conn.close()
 
 
-def setpoints_after_disarm(tlog: Path, sysid: int) -> dict[str, float]:
-    """From the controller's tlog of vehicle 1: the first HEARTBEAT that says disarmed, and what we sent after it."""
+def setpoints_after_event(tlog: Path, sysid: int, mode: int | None) -> dict[str, float]:
+    """From the controller's tlog of vehicle 1: the first HEARTBEAT that shows the event (disarmed in GUIDED_NOGPS,
+    or, with ``mode``, that mode), and what we sent after it (setpoints, and commands: none is expected)."""
     mlog = mavutil.mavlink_connection(str(tlog), dialect="ardupilotmega")
     t_disarmed = None
     last_sp = None
-    after = 0
+    after = commands_after = 0
     while (m := mlog.recv_match()) is not None:
         t = getattr(m, "_timestamp", 0.0)
         kind = m.get_type()
         if kind == "HEARTBEAT" and m.get_srcSystem() == sysid and t_disarmed is None:
-            if not m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED and m.custom_mode == 20:
+            armed = m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+            if (mode is None and not armed and m.custom_mode == 20) or (mode is not None and m.custom_mode == mode):
                 t_disarmed = t
+        elif kind == "COMMAND_LONG" and t_disarmed is not None:
+            commands_after += 1
         elif kind == "SET_ATTITUDE_TARGET":
             last_sp = t
             if t_disarmed is not None:
                 after += 1
-    return {"first_disarmed_heartbeat_wall_s": t_disarmed or float("nan"), "setpoints_after_it": after,
-            "last_setpoint_wall_s": last_sp or float("nan")}  # fmt: skip
+    return {"first_event_heartbeat_wall_s": t_disarmed or float("nan"), "setpoints_after_it": after,
+            "commands_after_it": commands_after, "last_setpoint_wall_s": last_sp or float("nan")}  # fmt: skip
 
 
 def main() -> int:
@@ -105,6 +109,8 @@ def main() -> int:
     ap.add_argument("--thrust-meaning", choices=("climb_rate", "thrust"), default="climb_rate")
     ap.add_argument("--duration", type=float, default=None, help="mission seconds (default: scenario 1's 80)")
     ap.add_argument("--disarm-at", type=float, default=None, help="force-disarm vehicle 1 this far into the mission")
+    ap.add_argument("--mode-change-at", type=float, default=None, help="switch vehicle 1 to --mode this far in")
+    ap.add_argument("--mode", type=int, default=9, help="with --mode-change-at: the mode number (default LAND)")
     ap.add_argument("--first-instance", type=int, default=4)
     args = ap.parse_args()
     root = apx.ardupilot_dir()
@@ -139,10 +145,15 @@ def main() -> int:
         with log.open("wb") as f:
             proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
         try:
-            if args.disarm_at is not None:
-                if wait_line(log, "mission clock started", proc, 120.0):
-                    time.sleep(args.disarm_at)
-                    figures["disarm_sent_wall_s"] = force_disarm(copters[0])
+            event_at = args.disarm_at if args.disarm_at is not None else args.mode_change_at
+            if event_at is not None and wait_line(log, "mission clock started", proc, 120.0):
+                time.sleep(event_at)
+                m = mavutil.mavlink
+                if args.disarm_at is not None:
+                    cmd = (m.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_DISARM)
+                else:
+                    cmd = (m.MAV_CMD_DO_SET_MODE, float(m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(args.mode))
+                figures["event_sent_wall_s"] = second_gcs_command(copters[0], *cmd)
             code = proc.wait(timeout=(sc.duration_s + 180.0))
         finally:
             if proc.poll() is None:
@@ -165,12 +176,13 @@ def main() -> int:
         if len(engaged):
             holds.append(truth.hold_after(tr, float(engaged[-1, 0]), HOLD_WATCH_S - 1.0))
     figures["hold_after_hand_back"] = holds
-    if args.disarm_at is not None:
-        d = setpoints_after_disarm(args.out / "offboard1_vehicle.tlog", 1)
-        sent = float(figures.get("disarm_sent_wall_s", float("nan")))  # type: ignore[arg-type]
-        d["disarm_to_heartbeat_s"] = d["first_disarmed_heartbeat_wall_s"] - sent  # the autopilot's report
-        d["disarm_to_last_setpoint_s"] = d["last_setpoint_wall_s"] - sent  # our control's end
-        figures["disarm"] = d
+    if args.disarm_at is not None or args.mode_change_at is not None:
+        mode = None if args.disarm_at is not None else args.mode
+        d = setpoints_after_event(args.out / "offboard1_vehicle.tlog", 1, mode)
+        sent = float(figures.get("event_sent_wall_s", float("nan")))  # type: ignore[arg-type]
+        d["event_to_heartbeat_s"] = d["first_event_heartbeat_wall_s"] - sent  # the autopilot's report
+        d["event_to_last_setpoint_s"] = d["last_setpoint_wall_s"] - sent  # our control's end
+        figures["event"] = d
     text = json.dumps(figures, indent=2, default=float)
     (args.out / "figures.json").write_text(text)
     print(text)

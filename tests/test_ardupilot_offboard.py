@@ -115,13 +115,26 @@ def test_a_disarm_mid_mission_ends_the_formation_within_one_setpoint_period(tmp_
     it), vehicle 1's reason is the disarm, vehicle 2 hands back to BRAKE, and the process exits 1 (not
     "mission complete" and 0, as before issue 15)."""
     f = _fly(tmp_path / "run", "--duration", "30", "--disarm-at", "8")
-    d = f["disarm"]
-    assert math.isfinite(d["first_disarmed_heartbeat_wall_s"])  # type: ignore[index]
-    assert d["setpoints_after_it"] == 0  # type: ignore[index]
+    d = f["event"]
+    assert math.isfinite(d["first_event_heartbeat_wall_s"])  # type: ignore[index]
+    assert d["setpoints_after_it"] == 0 and d["commands_after_it"] == 0  # type: ignore[index]
     assert f["offboard_exit_code"] == 1
     assert f["handed_back_because"][0] == "the autopilot disarmed"  # type: ignore[index]
     assert f["final_mode"][1] == "BRAKE"  # type: ignore[index]
     assert f["mission_flown_s"] < 12.0  # type: ignore[operator]
+
+
+def test_an_autopilot_side_mode_change_hands_the_formation_back(tmp_path: Path) -> None:
+    """What a failsafe does (here a second ground station switches vehicle 1 to LAND 8 s in): the controller
+    sends no setpoint and no command after the HEARTBEAT that shows LAND (it never commands over the
+    autopilot), vehicle 1's reason is "the autopilot left OFFBOARD", it lands, vehicle 2 holds in BRAKE, exit 1."""
+    f = _fly(tmp_path / "run", "--duration", "30", "--mode-change-at", "8", "--mode", "9")
+    d = f["event"]
+    assert math.isfinite(d["first_event_heartbeat_wall_s"])  # type: ignore[index]
+    assert d["setpoints_after_it"] == 0 and d["commands_after_it"] == 0  # type: ignore[index]
+    assert f["offboard_exit_code"] == 1
+    assert f["handed_back_because"] == ["the autopilot left OFFBOARD", "peer handed its vehicle back"]
+    assert f["final_mode"] == ["LAND", "BRAKE"]
 
 
 def _heartbeat(conn: object, sysid: int, timeout_s: float = 5.0) -> object:
@@ -149,9 +162,9 @@ def test_what_the_stand_in_copies_from_real_arducopter(reference_pair: list[ref.
 
     * landed auto-disarm: armed in GUIDED on the ground with nothing asking it to climb, vehicle 1 disarms
       itself after DISARM_DELAY (the issue's "disarmed 8.4 s in"); the stand-in has no ground, so none;
-    * LOITER without a pilot: vehicle 2, taken off in GUIDED to 4 m, switched to LOITER, sinks: the
-      stand-in sinks at PILOT_SPEED_UP (2.5 m/s, PILOT_SPEED_DN 0); real, averaged from 0.5 s to 1.5 s after
-      the switch (its vertical acceleration limit shapes the start), within 0.5 m/s of that;
+    * LOITER without a pilot: vehicle 2, taken off in GUIDED to 10 m, switched to LOITER, sinks: the
+      stand-in sinks at PILOT_SPEED_UP (2.5 m/s, PILOT_SPEED_DN 0); real, averaged from 2 s to 3 s after the
+      switch (PILOT_ACCEL_Z shapes the first second: 1.90 m/s averaged over 0.5-1.5 s), within 0.25 m/s;
     * GUIDED takes SET_ATTITUDE_TARGET: a 10 degree roll target in GUIDED is flown (the stand-in now does too).
     """
     m = mavutil.mavlink
@@ -164,10 +177,10 @@ def test_what_the_stand_in_copies_from_real_arducopter(reference_pair: list[ref.
         assert _command(c1, v1.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == m.MAV_RESULT_ACCEPTED
         assert _command(c1, v1.sysid, m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == m.MAV_RESULT_ACCEPTED
         t_armed = time.monotonic()
-        # vehicle 2 meanwhile: GUIDED take-off to 4 m
+        # vehicle 2 meanwhile: GUIDED take-off to 10 m
         assert _command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == m.MAV_RESULT_ACCEPTED
         assert _command(c2, v2.sysid, m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == m.MAV_RESULT_ACCEPTED
-        assert _command(c2, v2.sysid, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 4.0) == m.MAV_RESULT_ACCEPTED
+        assert _command(c2, v2.sysid, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10.0) == m.MAV_RESULT_ACCEPTED
         disarmed_after = None
         while time.monotonic() - t_armed < delay_s + 10.0:
             hb = _heartbeat(c1, v1.sysid)
@@ -180,25 +193,25 @@ def test_what_the_stand_in_copies_from_real_arducopter(reference_pair: list[ref.
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline:
             p = c2.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1.0)
-            if p is not None and p.get_srcSystem() == v2.sysid and p.z < -3.8:
+            if p is not None and p.get_srcSystem() == v2.sysid and p.z < -9.7:
                 z = p.z
                 break
-        assert z is not None, "vehicle 2 did not reach 4 m"
+        assert z is not None, "vehicle 2 did not reach 10 m"
         time.sleep(2.0)
         assert _command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 5.0) == m.MAV_RESULT_ACCEPTED  # LOITER
         t_loiter = time.monotonic()
         samples = []
-        while time.monotonic() - t_loiter < 1.6:
+        while time.monotonic() - t_loiter < 3.1:
             p = c2.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1.0)
             if p is not None and p.get_srcSystem() == v2.sysid:
                 samples.append((time.monotonic() - t_loiter, p.z))
-        late = [(t, zz) for t, zz in samples if 0.5 <= t <= 1.5]
+        late = [(t, zz) for t, zz in samples if 2.0 <= t <= 3.0]
         rate = (late[-1][1] - late[0][1]) / (late[-1][0] - late[0][0])
         print(
             f"landed auto-disarm after {disarmed_after:.2f} s (DISARM_DELAY {delay_s:g} s); LOITER without a "
-            f"pilot sinks at {rate:.2f} m/s (0.5-1.5 s after the switch; the stand-in: {PILOT_SPEED_UP_M_S:g})"
+            f"pilot sinks at {rate:.2f} m/s (2-3 s after the switch; the stand-in: {PILOT_SPEED_UP_M_S:g})"
         )
-        assert abs(rate - PILOT_SPEED_UP_M_S) <= 0.5
+        assert abs(rate - PILOT_SPEED_UP_M_S) <= 0.25
         # GUIDED flies attitude targets: back to GUIDED, then a 10 degree roll target at hover climb rate
         assert _command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == m.MAV_RESULT_ACCEPTED
         q = (math.cos(math.radians(5.0)), math.sin(math.radians(5.0)), 0.0, 0.0)

@@ -92,8 +92,10 @@ def start_reference_copters(
             proc = apx.start_arducopter(binary, first_instance + i, folder / "sitl", h, [own], sysids[i], model="+",
                                         extra_args=VICON_ARGS if frame == "mocap" else ())  # fmt: skip
             copters.append(ReferenceCopter(i, first_instance + i, sysids[i], h, folder / "sitl", proc))
-        conns = [apx.connect(c.instance) for c in copters]
+        conns: list[Any] = []
         try:
+            for c in copters:
+                conns.append(apx.connect(c.instance))
             if frame == "mocap":
                 set_origins(conns, [c.sysid for c in copters], [c.proc for c in copters], home1)  # type: ignore[arg-type]
             for c, conn in zip(copters, conns, strict=True):
