@@ -9,7 +9,7 @@ conversion), the Zenoh link to the peer (:class:`~ycable.offboard.latest_peer.La
 optional ground-station link (:class:`~ycable.offboard.gcs_hooks.GcsHooks`), an
 :class:`~flightstack.offboard_supervisor.OffboardSupervisor` and a
 :class:`~ycable.offboard.recorder.Recorder`. Every tick at ``setpoint_hz``: MAVLink in -> telemetry
-checks -> supervisor -> position loop and peer packet -> SET_ATTITUDE_TARGET and commands out ->
+checks -> supervisor -> position loop and peer packet -> commands and SET_ATTITUDE_TARGET out ->
 ground station -> record. :mod:`ycable.offboard.runner` ticks one or both controllers on the clock.
 
 The two controllers run on their own clocks (a real pair does), so the peer rule is "the newest
@@ -183,10 +183,10 @@ class VehicleController:
             self._engaged_on_frame()
         if self.have_meas:
             self._position_loop(now_s, act.engaged_now, act.status)
+        for cmd in act.commands:  # before this tick's setpoint: ArduCopter in GUIDED (its take-off) flies one too,
+            link.send_command(cmd)  # so the switch to GUIDED_NOGPS must reach it first
         if act.stream:
             self._send_setpoint(act.neutral_setpoint)
-        for cmd in act.commands:
-            link.send_command(cmd)
         if self.gcs is not None:
             self.gcs.service(now_s, link.armed, self.meas if self.have_meas else None)
         mission_s = self.mission.mission_time(now_s) if self.mission is not None else math.nan
