@@ -16,7 +16,7 @@ TELEMETRY_STREAMS = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION")
 FRAME_SOURCES = ("mocap", "gps")  # [frame] source: one shared external frame, or per-vehicle GPS EKF origins
 FRAME_GATES = ("enforce", "warn")  # [frame] gate: refuse to engage on a poor frame, or only warn (research runs)
 # [ardupilot] hold_mode: the ArduCopter modes that hold where they are with no pilot input (docs/offboard.md,
-# "Hand-back on ArduCopter"); LOITER, ALT_HOLD and POSHOLD follow the throttle stick and descend without one.
+# "Hand-back"); LOITER, ALT_HOLD and POSHOLD follow the throttle stick and descend without one.
 # Mode numbers as mavlink_bridge.modes (this layer does not import it).
 ARDUPILOT_HOLD_MODES = {17: "BRAKE", 4: "GUIDED"}
 FORMATION_ORIGIN_VEHICLE1 = "vehicle1"  # [frame] formation_origin: vehicle 1's EKF origin (else [lat, lon, alt])

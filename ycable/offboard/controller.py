@@ -67,7 +67,7 @@ class VehicleOptions:
     gcs_url: str | None = None  # udpout:host:port of a ground station for this controller's own link
     exit_at_end: bool = False  # vehicle 1: hand back and stop when the mission's duration has elapsed
     target_system: int | None = None  # the autopilot's system id (default: sitl.toml [mavlink] system_ids)
-    takeoff: bool = False  # take off with the autopilot's own take-off (PX4) before engaging
+    takeoff: bool = False  # take off with the autopilot's own take-off (PX4 AUTO.TAKEOFF, ArduCopter GUIDED) first
     autopilot_model: str | None = None  # offboard_gains.toml [model.NAME] of the lag-aware UDE (default: autopilot)
 
 

@@ -71,8 +71,9 @@ def build_parser(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument(
         "--takeoff",
         action="store_true",
-        help="PX4: arm (implies --arm) and take off with the autopilot's own take-off to "
-        "offboard.toml [mode] takeoff_height_m, then engage; without it the vehicle must be airborne",
+        help="arm (implies --arm) and take off with the autopilot's own take-off (PX4 AUTO.TAKEOFF; ArduCopter "
+        "NAV_TAKEOFF in GUIDED) to offboard.toml [mode] takeoff_height_m, then engage; without it the vehicle "
+        "must be airborne",
     )
     ap.add_argument(
         "--gcs",
