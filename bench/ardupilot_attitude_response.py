@@ -53,17 +53,6 @@ SETPOINT_PERIOD_S = 0.01
 TAKEOFF_M = 10.0
 
 
-def command(conn: object, sysid: int, cmd: int, *p: float) -> int:
-    params = [*p] + [0.0] * (7 - len(p))
-    conn.mav.command_long_send(sysid, 1, cmd, 0, *params)  # type: ignore[attr-defined]
-    deadline = time.monotonic() + 5.0
-    while time.monotonic() < deadline:
-        m = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.5)  # type: ignore[attr-defined]
-        if m is not None and m.command == cmd:
-            return int(m.result)
-    raise TimeoutError(f"no COMMAND_ACK for {cmd}")
-
-
 def quat(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
     cr, sr, cp, sp, cy, sy = (math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2),
                               math.cos(yaw / 2), math.sin(yaw / 2))  # fmt: skip
@@ -165,10 +154,10 @@ def main() -> int:
     try:
         conn = apx.connect(args.instance)
         rec = Recorder(conn, 1)
-        command(conn, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, float(M.MAVLINK_MSG_ID_ATTITUDE), 5000.0)
-        assert command(conn, 1, M.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == M.MAV_RESULT_ACCEPTED  # GUIDED
-        assert command(conn, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == M.MAV_RESULT_ACCEPTED
-        assert command(conn, 1, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, TAKEOFF_M) == M.MAV_RESULT_ACCEPTED
+        apx.command(conn, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, float(M.MAVLINK_MSG_ID_ATTITUDE), 5000.0)
+        assert apx.command(conn, 1, M.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == M.MAV_RESULT_ACCEPTED  # GUIDED
+        assert apx.command(conn, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == M.MAV_RESULT_ACCEPTED
+        assert apx.command(conn, 1, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, TAKEOFF_M) == M.MAV_RESULT_ACCEPTED
         deadline = time.monotonic() + 40.0
         while time.monotonic() < deadline:
             p = conn.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1.0)
@@ -176,9 +165,9 @@ def main() -> int:
                 break
         time.sleep(3.0)
         yaw = conn.recv_match(type="ATTITUDE", blocking=True, timeout=2.0).yaw
-        assert command(conn, 1, M.MAV_CMD_DO_SET_MODE, 1.0, 20.0) == M.MAV_RESULT_ACCEPTED  # GUIDED_NOGPS
+        assert apx.command(conn, 1, M.MAV_CMD_DO_SET_MODE, 1.0, 20.0) == M.MAV_RESULT_ACCEPTED  # GUIDED_NOGPS
         spans = fly(rec, blocks, yaw)
-        command(conn, 1, M.MAV_CMD_DO_SET_MODE, 1.0, 17.0)  # BRAKE
+        apx.command(conn, 1, M.MAV_CMD_DO_SET_MODE, 1.0, 17.0)  # BRAKE
         names = ("ATC_INPUT_TC", "ATC_ANG_RLL_P", "ATC_ANG_PIT_P", "ATC_RAT_RLL_P", "ATC_RAT_RLL_I", "ATC_RAT_RLL_D")
         params = {n: apx.read_param(conn, 1, n) for n in names}
         conn.close()

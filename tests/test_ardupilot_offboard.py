@@ -146,17 +146,6 @@ def _heartbeat(conn: object, sysid: int, timeout_s: float = 5.0) -> object:
     raise TimeoutError("no HEARTBEAT")
 
 
-def _command(conn: object, sysid: int, command: int, *params: float) -> int:
-    p = [*params] + [0.0] * (7 - len(params))
-    conn.mav.command_long_send(sysid, 1, command, 0, *p)  # type: ignore[attr-defined]
-    deadline = time.monotonic() + 5.0
-    while time.monotonic() < deadline:
-        m = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.5)  # type: ignore[attr-defined]
-        if m is not None and m.get_srcSystem() == sysid and m.command == command:
-            return int(m.result)
-    raise TimeoutError(f"no COMMAND_ACK for {command}")
-
-
 def test_what_the_stand_in_copies_from_real_arducopter(reference_pair: list[ref.ReferenceCopter]) -> None:
     """The stand-in's (sim_plant/arducopter_vehicle.py) pilot-free behaviours, measured on the real firmware:
 
@@ -174,13 +163,13 @@ def test_what_the_stand_in_copies_from_real_arducopter(reference_pair: list[ref.
         for c, v in ((c1, v1), (c2, v2)):
             c.mav.request_data_stream_send(v.sysid, 1, m.MAV_DATA_STREAM_ALL, 20, 1)
         delay_s = apx.read_param(c1, v1.sysid, "DISARM_DELAY")
-        assert _command(c1, v1.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == m.MAV_RESULT_ACCEPTED
-        assert _command(c1, v1.sysid, m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == m.MAV_RESULT_ACCEPTED
+        assert apx.command(c1, v1.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == m.MAV_RESULT_ACCEPTED
+        assert apx.command(c1, v1.sysid, m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == m.MAV_RESULT_ACCEPTED
         t_armed = time.monotonic()
         # vehicle 2 meanwhile: GUIDED take-off to 10 m
-        assert _command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == m.MAV_RESULT_ACCEPTED
-        assert _command(c2, v2.sysid, m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == m.MAV_RESULT_ACCEPTED
-        assert _command(c2, v2.sysid, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10.0) == m.MAV_RESULT_ACCEPTED
+        assert apx.command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == m.MAV_RESULT_ACCEPTED
+        assert apx.command(c2, v2.sysid, m.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == m.MAV_RESULT_ACCEPTED
+        assert apx.command(c2, v2.sysid, m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10.0) == m.MAV_RESULT_ACCEPTED
         disarmed_after = None
         while time.monotonic() - t_armed < delay_s + 10.0:
             hb = _heartbeat(c1, v1.sysid)
@@ -198,7 +187,7 @@ def test_what_the_stand_in_copies_from_real_arducopter(reference_pair: list[ref.
                 break
         assert z is not None, "vehicle 2 did not reach 10 m"
         time.sleep(2.0)
-        assert _command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 5.0) == m.MAV_RESULT_ACCEPTED  # LOITER
+        assert apx.command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 5.0) == m.MAV_RESULT_ACCEPTED  # LOITER
         t_loiter = time.monotonic()
         samples = []
         while time.monotonic() - t_loiter < 3.1:
@@ -213,7 +202,7 @@ def test_what_the_stand_in_copies_from_real_arducopter(reference_pair: list[ref.
         )
         assert abs(rate - PILOT_SPEED_UP_M_S) <= 0.25
         # GUIDED flies attitude targets: back to GUIDED, then a 10 degree roll target at hover climb rate
-        assert _command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == m.MAV_RESULT_ACCEPTED
+        assert apx.command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 4.0) == m.MAV_RESULT_ACCEPTED
         q = (math.cos(math.radians(5.0)), math.sin(math.radians(5.0)), 0.0, 0.0)
         rolls = []
         t0 = time.monotonic()
@@ -225,7 +214,7 @@ def test_what_the_stand_in_copies_from_real_arducopter(reference_pair: list[ref.
         hb = _heartbeat(c2, v2.sysid)
         mean_roll = sum(rolls) / len(rolls) if rolls else math.nan
         assert hb.custom_mode == 4 and abs(mean_roll - 10.0) < 2.0, rolls  # type: ignore[attr-defined]
-        _command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 17.0)  # BRAKE before the instances are stopped
+        apx.command(c2, v2.sysid, m.MAV_CMD_DO_SET_MODE, 1.0, 17.0)  # BRAKE before the instances are stopped
     finally:
         c1.close()
         c2.close()

@@ -184,3 +184,15 @@ def local_position(conn: Any, sysid: int, timeout_s: float = 5.0) -> tuple[float
         if m is not None and m.get_srcSystem() == sysid:
             return float(m.x), float(m.y), float(m.z)
     raise TimeoutError(f"ArduCopter system {sysid}: no LOCAL_POSITION_NED in {timeout_s:g} s")
+
+
+def command(conn: Any, sysid: int, command_id: int, *params: float, timeout_s: float = 5.0) -> int:
+    """COMMAND_LONG (params padded to seven) and the MAV_RESULT of its COMMAND_ACK from ``sysid``; TimeoutError."""
+    p = [float(v) for v in params] + [0.0] * (7 - len(params))
+    conn.mav.command_long_send(sysid, 1, command_id, 0, *p)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.5)
+        if m is not None and m.get_srcSystem() == sysid and m.command == command_id:
+            return int(m.result)
+    raise TimeoutError(f"ArduCopter system {sysid}: no COMMAND_ACK for command {command_id} in {timeout_s:g} s")
