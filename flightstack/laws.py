@@ -96,6 +96,9 @@ def ude_estimate(
         out[k] = (rate[k] - rate0[k] - integral[k]) / t_const[k]
 
 
+MIN_TILT_THRUST_G = 1e-6  # command_conversion: the tilt is computed with at least this fraction of m g
+
+
 @njit(cache=True)
 def command_conversion(
     u_xi: np.ndarray,
@@ -117,9 +120,12 @@ def command_conversion(
     ct = max(math.cos(theta), 0.2)
     F = mass * (g - u_xi[Z]) / (cf * ct)
     F = min(max(F, thrust_min), thrust_max)
+    # the tilt's thrust: never 0 (thrust_min may be): at no thrust no tilt accelerates the vehicle, so the
+    # tilt keeps the demand's direction and saturates at max_tilt below, finite (not 0 / 0 or inf)
+    F_tilt = max(F, MIN_TILT_THRUST_G * mass * g)
     sp, cp = math.sin(psi), math.cos(psi)
-    theta_d = -mass * (u_xi[X] * cp + u_xi[Y] * sp) / (F * cf)
-    phi_d = -mass * (u_xi[X] * sp - u_xi[Y] * cp) / F
+    theta_d = -mass * (u_xi[X] * cp + u_xi[Y] * sp) / (F_tilt * cf)
+    phi_d = -mass * (u_xi[X] * sp - u_xi[Y] * cp) / F_tilt
     out[0] = F
     out[1] = min(max(phi_d, -max_tilt), max_tilt)
     out[2] = min(max(theta_d, -max_tilt), max_tilt)

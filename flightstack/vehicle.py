@@ -61,6 +61,7 @@ class FlightStack:
         self.trajectory = trajectory
         self.ude_enabled = ude_enabled
         self.ratio = int(round(gains.attitude_hz / gains.position_hz))
+        self.rates_hz = (gains.attitude_hz, gains.position_hz)  # fixed for the stack's life (apply_gains)
         self.dt_att_s = 1.0 / gains.attitude_hz
         self.dt_pos_s = 1.0 / gains.position_hz
         af = Airframe.of(vehicle)
@@ -114,7 +115,7 @@ class FlightStack:
     # ------------------------------------------------------------------------------------------
     def apply_gains(self, gains: Gains) -> None:
         """Load gains (at construction, or live: UDE integrals are rescaled so f_hat does not jump)."""
-        if (gains.attitude_hz, gains.position_hz) != (1.0 / self.dt_att_s, 1.0 / self.dt_pos_s):
+        if (gains.attitude_hz, gains.position_hz) != self.rates_hz:  # the rates themselves: 1 / (1 / hz) is not hz
             raise ValueError("loop rates cannot change while the flight stack runs")
         self.gains = gains
         lg = loop_gains(gains, self.vehicle, self.dt_att_s)

@@ -397,3 +397,16 @@ def test_apply_gains_without_rescaling_would_jump() -> None:
         fs.apply_gains(GAINS.with_epsilon(0.5))
         fs.ude_xi_int[:], fs.ude_eta_int[:] = xi_int, eta_int  # what a non-bumpless change would do
     assert np.max(np.abs(naive.tick() - same.tick())) > 1e-3
+
+
+@pytest.mark.parametrize("hz", [49.0, 93.0, 98.0, 99.0, 103.0])
+def test_every_rate_the_config_accepts_constructs_and_takes_live_gains(hz: float) -> None:
+    """Issue 13: ``apply_gains`` compared ``1 / (1 / hz)`` with ``hz`` by ``!=``; for these rates the round trip
+    is not exact in binary floating point, so a rate the config check accepts failed at construction."""
+    from dataclasses import replace
+
+    gains = replace(GAINS, attitude_hz=hz, position_hz=hz)
+    fs = FlightStack(1, VEHICLE, gains, InProcessPeerBus().link(1), Trajectory(SCENARIO.reference))
+    fs.apply_gains(replace(gains, epsilon=2.0 * gains.epsilon))  # live: same rates, new epsilon
+    with pytest.raises(ValueError, match="loop rates cannot change"):
+        fs.apply_gains(replace(gains, attitude_hz=2 * hz, position_hz=2 * hz))

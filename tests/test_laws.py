@@ -557,3 +557,19 @@ def test_mix_rejects_non_finite_wrench_and_leaves_output(bad: float, index: int,
     out = np.array([0.1, 0.2, 0.3, 0.4])
     assert laws.mix(wrench, ALLOC_INV, T_MAX, ideal, out) is False
     np.testing.assert_array_equal(out, [0.1, 0.2, 0.3, 0.4])
+
+
+@pytest.mark.parametrize(("ux", "uy", "want"), [(1.0, 0.0, "tilted"), (0.0, 0.0, "level"), (-2.0, 3.0, "tilted")])
+def test_command_conversion_at_zero_thrust_gives_finite_tilt(ux: float, uy: float, want: str) -> None:
+    """Issue 13: with ``thrust_min`` 0 (the config allows it) and a demand to fall at g or faster, F was clamped
+    to 0 and then divided by: the tilt became inf or NaN (0 / 0) and went on to the attitude loop. At zero
+    thrust no tilt makes a horizontal acceleration; the tilt keeps the demand's direction, clamped."""
+    out = np.zeros(3)
+    u = np.array([0.0, ux, uy, 2.0 * G])  # psi, x, y, z: u_z = 2 g asks for more than free fall
+    laws.command_conversion(u, np.zeros(3), MASS, G, 0.0, THRUST_MAX, MAX_TILT, out)
+    assert np.all(np.isfinite(out)) and out[0] == 0.0
+    if want == "level":
+        assert out[1] == 0.0 and out[2] == 0.0
+    else:
+        assert max(abs(out[1]), abs(out[2])) == pytest.approx(MAX_TILT)
+        assert np.sign(out[2]) == -np.sign(ux) or ux == 0.0  # pitch forward (negative) for +x
