@@ -60,3 +60,32 @@ def test_an_unexpected_error_in_the_loop_hands_both_vehicles_back_to_hold(tmp_pa
     stats = json.loads((plant.out / "plant_stats.json").read_text())
     for v in stats["vehicles"]:
         assert v["mode"] == "AUTO.LOITER" and v["offboard_losses"] == 0, v
+
+
+def test_a_stop_signal_waits_for_the_end_of_the_tick() -> None:
+    """A SIGTERM arriving inside a tick is delivered when the tick is done, never in its middle (a hand-back
+    torn between the supervisor's decision and its hold command once left a vehicle on its last setpoint for a
+    retry period, and the pair drifted apart)."""
+    import os
+    import signal as sig
+
+    from ycable.offboard.runner import whole_tick
+
+    class Stopped(Exception):
+        pass
+
+    def raise_stopped(signum: int, frame: object) -> None:
+        raise Stopped
+
+    previous = sig.signal(sig.SIGTERM, raise_stopped)
+    done = []
+    try:
+        with pytest.raises(Stopped):
+            with whole_tick():
+                os.kill(os.getpid(), sig.SIGTERM)
+                for _ in range(1000):  # bytecode after the signal: a handler would have run by now
+                    pass
+                done.append("the whole tick")
+        assert done == ["the whole tick"]
+    finally:
+        sig.signal(sig.SIGTERM, previous)

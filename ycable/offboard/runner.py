@@ -9,7 +9,10 @@ clean exit always leaves the vehicles in their own hold. A second one leaves at 
 from __future__ import annotations
 
 import logging
+import signal
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 from flightstack.offboard_supervisor import CMD_HOLD, STOPPED, Phase, clean_end
 from ground.offboard_config import OffboardConfig
@@ -42,7 +45,8 @@ def run_controllers(
                 if c.link.target is None and now_s > ocfg.heartbeat_wait_s:
                     raise OffboardError(f"vehicle {c.vehicle_id}: no autopilot HEARTBEAT on {c.opts.vehicle_url} "
                                         f"from system {c.link.sysid} within {ocfg.heartbeat_wait_s:g} s")  # fmt: skip
-                c.tick(now_s, speed)
+                with whole_tick():
+                    c.tick(now_s, speed)
             stopping = stopping_since is not None
             done = all(
                 (c.sup.phase == Phase.HANDED_BACK and c.sup.hold_confirmed) or (stopping and c.link.target is None)
@@ -83,6 +87,21 @@ def run_controllers(
             log.error("vehicle %d: the formation ended early: %s", c.vehicle_id, c.sup.reason)
             code = 1
     return code
+
+
+STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
+@contextmanager
+def whole_tick() -> Iterator[None]:
+    """Ctrl-C and SIGTERM wait until the tick is done: raised inside it (they unwind as KeyboardInterrupt /
+    SystemExit), they tore a tick between the supervisor's decision and the command it decided (a hand-back
+    whose hold command then went out a retry period late, while the vehicle flew its last setpoint)."""
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)  # a pending stop is delivered here, between ticks
 
 
 def emergency_hold(controllers: list[VehicleController], ocfg: OffboardConfig) -> None:
