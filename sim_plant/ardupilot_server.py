@@ -31,12 +31,10 @@ import numpy as np
 from ground.ardupilot_sim_config import ArduPilotSimConfig
 from ground.config import VehicleParams
 from ground.kinematics import quat_from_euler, rot_body_to_ned
-from ground.log_rows import PLANT_ROW
 from ground.scenario import Scenario
 from mavlink_bridge.ardupilot_json import parse_servo_packet, sensor_line
 from sim_plant.plant import Plant, PlantFault
-from sim_plant.records import write_records
-from sim_plant.vehicle_mode import ROWS_CHUNK
+from sim_plant.records import PlantRows, server_stats, write_records
 from sim_plant.wall_clock import Lateness
 
 log = logging.getLogger("sim_plant")
@@ -117,7 +115,6 @@ class ArduPilotJsonServer:
             raise
         self.fault: str | None = None
         self.release_t_s: float | None = None
-        self.stand_left_s: list[float | None] = [None, None]
         self.lateness = Lateness()
         self._cmd = np.zeros(4)
         self._scratch = np.zeros((4, 3))
@@ -198,8 +195,7 @@ class ArduPilotJsonServer:
     # -- the run -----------------------------------------------------------------------------------
     def run(self) -> dict[str, object]:
         """Serve until SIGINT/SIGTERM (KeyboardInterrupt), a plant fault or the duration; writes rows and stats."""
-        rows = np.full((ROWS_CHUNK, PLANT_ROW), np.nan)
-        n_rows = 0
+        rows = PlantRows()
         self._await_packets(time.monotonic() + self.connect_timeout_s)
         wall0 = time.perf_counter()
         k = 0
@@ -208,15 +204,8 @@ class ArduPilotJsonServer:
                 for lk in self.links:
                     self._apply(lk)
                 if k % self.log_every == 0:
-                    if n_rows == rows.shape[0]:
-                        rows = np.vstack([rows, np.full((ROWS_CHUNK, PLANT_ROW), np.nan)])
-                    self.plant.log_row(rows[n_rows])
-                    n_rows += 1
-                for i in (0, 1):
-                    if self.plant.held(i) and self.plant.lifts_off(i):
-                        self.plant.leave_stand(i)
-                        self.stand_left_s[i] = self.plant.t_s
-                        log.info("vehicle %d lifts off its stand at t = %.3f s", i + 1, self.plant.t_s)
+                    rows.append(self.plant)
+                self.plant.release_stands()  # ArduCopter spins its motors only when armed
                 try:
                     self.plant.step(self.substeps)
                 except PlantFault as exc:
@@ -234,21 +223,13 @@ class ArduPilotJsonServer:
                     break  # every packet taken in has been answered
                 self._await_packets(time.monotonic() + self.lockstep_timeout_s)
         finally:
-            stats = self._finish(rows[:n_rows], time.perf_counter() - wall0, k)
+            stats = self._finish(rows.array, time.perf_counter() - wall0, k)
         return stats
 
     def _finish(self, rows: np.ndarray, wall_s: float, steps: int) -> dict[str, object]:
         p = self.plant
         stats: dict[str, object] = {
-            "mode": "ardupilot",
-            **p.run_stats(),
-            "wall_s": wall_s,
-            "steps": steps,
-            "stand_left_s": self.stand_left_s,
-            "max_behind_wall_s": self.lateness.max_behind_s,
-            "late_events": self.lateness.events,
-            "plant_fault": self.fault,
-            "payload_released_s": self.release_t_s,
+            **server_stats("ardupilot", p, wall_s, steps, self.lateness, self.fault, self.release_t_s),
             "vehicles": [
                 {
                     "packets": lk.packets,

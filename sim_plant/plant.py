@@ -7,6 +7,7 @@ rotor model is ``ideal``), thrust k_f w^2.
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -15,6 +16,8 @@ from ground.config import VehicleParams
 from ground.kinematics import rot_body_to_ned
 from ground.log_rows import TRUTH_SIZE
 from sim_plant import dynamics as dyn
+
+log = logging.getLogger("sim_plant")
 
 FAULT_REASONS = {
     dyn.STATUS_NON_FINITE: "the state became non-finite",
@@ -82,6 +85,7 @@ class Plant:
         self.slack_time_s = 0.0
         self._slack = False
         self.min_tension_n = math.inf
+        self.stand_left_s: list[float | None] = [None, None]  # when each vehicle left its launch stand
         self.y[0:3] = pos1_ned_m
         self.y[dyn.QUAD_STRIDE : dyn.QUAD_STRIDE + 3] = pos2_ned_m
         hover_w = math.sqrt(
@@ -125,6 +129,15 @@ class Plant:
         bits = int(self.prm[dyn.P_FIX_QUADS] + 0.5) & ~(1 << i)
         self.prm[dyn.P_FIX_QUADS] = float(bits)
         self._refresh()
+
+    def release_stands(self, may_leave: tuple[bool, bool] = (True, True)) -> None:
+        """Each held vehicle that ``may_leave`` (e.g. armed) and whose thrust lifts it leaves its stand now; the
+        time is kept in ``stand_left_s`` and logged."""
+        for i in (0, 1):
+            if may_leave[i] and self.held(i) and self.lifts_off(i):
+                self.leave_stand(i)
+                self.stand_left_s[i] = self.t_s
+                log.info("vehicle %d lifts off its stand at t = %.3f s", i + 1, self.t_s)
 
     def lifts_off(self, i: int) -> bool:
         """Whether held vehicle i's stand would let it go now: the upward part of its rotor thrust exceeds its

@@ -46,7 +46,6 @@ import numpy as np
 
 from ground.config import Gains, VehicleParams
 from ground.kinematics import quat_from_euler, rot_body_to_ned
-from ground.log_rows import PLANT_ROW
 from ground.mocap_config import MocapConfig
 from ground.px4_sim_config import Px4SimConfig
 from ground.scenario import Scenario
@@ -55,9 +54,8 @@ from mavlink_bridge import hil
 from mavlink_bridge.vision_odometry import odometry_fields
 from sim_plant.plant import PlantFault
 from sim_plant.px4_sensors import Px4Sensors, steps_per_sample
-from sim_plant.records import write_records
+from sim_plant.records import PlantRows, server_stats, write_records
 from sim_plant.server import LockstepError, PlantServer, VehicleLink
-from sim_plant.vehicle_mode import ROWS_CHUNK
 from sim_plant.wall_clock import Lateness
 
 log = logging.getLogger("sim_plant")
@@ -115,7 +113,6 @@ class Px4PlantServer(PlantServer):
         dt_s = self.dt_us * 1e-6
         self.px4_links = [Px4Link(Px4Sensors(px4, i, dt_s)) for i in (0, 1)]
         self.truth_every = steps_per_sample(px4.truth_rate_hz, dt_s)
-        self.stand_left_s: list[float | None] = [None, None]
         self.lateness = Lateness()
         self.lockstep_s: float | None = None
         self._hook = sitl.release_hook_vehicle - 1
@@ -222,18 +219,12 @@ class Px4PlantServer(PlantServer):
 
     # -- the run -----------------------------------------------------------------------------------
     def _stand(self) -> None:
-        """Each vehicle leaves its stand once armed and its thrust lifts it (``Plant.lifts_off``)."""
-        p = self.plant
-        for i in (0, 1):
-            if p.held(i) and self.px4_links[i].armed and p.lifts_off(i):
-                p.leave_stand(i)
-                self.stand_left_s[i] = p.t_s
-                log.info("vehicle %d lifts off its stand at t = %.3f s", i + 1, p.t_s)
+        """Each vehicle leaves its stand once armed and its thrust lifts it (``Plant.release_stands``)."""
+        self.plant.release_stands((self.px4_links[0].armed, self.px4_links[1].armed))
 
     def run(self) -> dict[str, object]:
         """Serve until SIGINT/SIGTERM (KeyboardInterrupt), a plant fault, both links lost or the duration."""
-        rows = np.full((ROWS_CHUNK, PLANT_ROW), np.nan)
-        n_rows = 0
+        rows = PlantRows()
         self.wait_for_vehicles()
         wall0 = time.perf_counter()
         k = 0
@@ -241,10 +232,7 @@ class Px4PlantServer(PlantServer):
             while self.max_duration_s is None or self.plant.t_s < self.max_duration_s:
                 self._send_sensors(k)
                 if k % self.log_every == 0:
-                    if n_rows == rows.shape[0]:
-                        rows = np.vstack([rows, np.full((ROWS_CHUNK, PLANT_ROW), np.nan)])
-                    self.plant.log_row(rows[n_rows])
-                    n_rows += 1
+                    rows.append(self.plant)
                 self._await_px4(k, wall0)
                 if all(link.lost for link in self.links):
                     log.error("both PX4 links lost at t = %.3f s", self.plant.t_s)
@@ -259,7 +247,7 @@ class Px4PlantServer(PlantServer):
                     break
                 k += 1
         finally:
-            stats = self._finish(rows[:n_rows], time.perf_counter() - wall0, k)
+            stats = self._finish(rows.array, time.perf_counter() - wall0, k)
         return stats
 
     def _await_px4(self, k: int, wall0: float) -> None:
@@ -286,16 +274,8 @@ class Px4PlantServer(PlantServer):
     def _finish(self, rows: np.ndarray, wall_s: float, steps: int) -> dict[str, object]:
         p = self.plant
         stats: dict[str, object] = {
-            "mode": "px4",
-            **p.run_stats(),
-            "wall_s": wall_s,
-            "steps": steps,
+            **server_stats("px4", p, wall_s, steps, self.lateness, self.fault, self.release_t_s),
             "lockstep_from_s": self.lockstep_s,
-            "max_behind_wall_s": self.lateness.max_behind_s,
-            "late_events": self.lateness.events,
-            "stand_left_s": self.stand_left_s,
-            "plant_fault": self.fault,
-            "payload_released_s": self.release_t_s,
             "vehicles_lost": [lk.index + 1 for lk in self.links if lk.lost],
             "hil_rejected": [lk.rejected for lk in self.links],
             "hil_bad_data": [(lk.stream.bad_data if lk.stream else 0) for lk in self.links],

@@ -16,7 +16,6 @@ so a run through this path is repeatable in its figures but not bit for bit.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -26,13 +25,13 @@ from pathlib import Path
 import numpy as np
 
 from ground.config import Gains, VehicleParams
-from ground.log_rows import PLANT_ROW
 from ground.scenario import Scenario
 from ground.sim_estimate_config import SimEstimateConfig
 from ground.sitl_config import SitlConfig
 from sim_plant.arducopter_vehicle import ArduCopterVehicle
 from sim_plant.plant import Plant, PlantFault
 from sim_plant.px4_vehicle import Px4Vehicle
+from sim_plant.records import PlantRows, write_records
 from sim_plant.wall_clock import Lateness
 
 log = logging.getLogger("sim_plant")
@@ -45,9 +44,6 @@ class ArduPilotParams:
     guid_options: int = 0  # GUID_OPTIONS (bit 3: SET_ATTITUDE_TARGET thrust is thrust)
     climb_up_m_s: float = 2.5  # WPNAV_SPEED_UP
     climb_down_m_s: float = 1.5  # WPNAV_SPEED_DN
-
-
-ROWS_CHUNK = 4096  # log rows are allocated in chunks: the run's length is not known in advance
 
 
 class VehicleModeServer:
@@ -118,8 +114,7 @@ class VehicleModeServer:
     def run(self) -> dict[str, object]:
         """Loop until SIGTERM/SIGINT, a plant fault or ``max_duration_s``; writes rows and stats."""
 
-        rows = np.full((ROWS_CHUNK, PLANT_ROW), np.nan)
-        n_rows = 0
+        rows = PlantRows()
         wall0 = time.perf_counter()
         k = 0
         try:
@@ -134,11 +129,8 @@ class VehicleModeServer:
                     for i, v in enumerate(self.vehicles):
                         self.plant.set_motor_commands(i, v.control(t))
                     if k % self.log_every == 0:
-                        if n_rows == rows.shape[0]:
-                            rows = np.vstack([rows, np.full((ROWS_CHUNK, PLANT_ROW), np.nan)])
-                        self.plant.log_row(rows[n_rows])
-                        rows[n_rows, 0] = t  # boot time: the clock the vehicles' telemetry carries
-                        n_rows += 1
+                        row = rows.append(self.plant)
+                        row[0] = t  # boot time: the clock the vehicles' telemetry carries
                     try:
                         self.plant.step(self.substeps)
                     except PlantFault as exc:
@@ -152,11 +144,10 @@ class VehicleModeServer:
                 if delay > 0:
                     time.sleep(delay)
         finally:
-            stats = self._finish(rows[:n_rows], time.perf_counter() - wall0)
+            stats = self._finish(rows.array, time.perf_counter() - wall0)
         return stats
 
     def _finish(self, rows: np.ndarray, wall_s: float) -> dict[str, object]:
-        np.save(self.out_dir / "plant_rows.npy", rows)
         p = self.plant
         stats: dict[str, object] = {
             "mode": "vehicle",
@@ -173,8 +164,7 @@ class VehicleModeServer:
             "payload_released_s": self.release_t_s,
             "vehicles": [{"sysid": v.sysid, "mode": v.mode_name, "armed": v.armed, **v.stats} for v in self.vehicles],
         }
-        (self.out_dir / "plant_stats.json").write_text(json.dumps(stats, indent=2))
-        log.info("stopped at t=%.3f s: %d log rows and the stats written", self.t_boot_s, rows.shape[0])
+        write_records(self.out_dir, rows, stats, self.t_boot_s)
         return stats
 
     def close(self) -> None:

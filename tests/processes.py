@@ -5,10 +5,12 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from ycable.launcher.children import free_ports
 
@@ -58,3 +60,25 @@ def vehicle_mode_plant(
         yield VehicleProcess(proc, ports, out, stderr_path)
     finally:
         stop(proc)
+
+
+def serve_fakes(server: Any, fakes: list[Any], lockstep_error: type[BaseException]
+                ) -> tuple[dict[str, object], BaseException | None]:  # fmt: skip
+    """Run a plant server against scripted autopilots, each on its own thread: the server's stats, or the
+    lockstep error it raised; the server is closed and every fake stopped and joined, whatever happened."""
+    threads = [threading.Thread(target=f.run, daemon=True) for f in fakes]
+    for t in threads:
+        t.start()
+    err: BaseException | None = None
+    stats: dict[str, object] = {}
+    try:
+        stats = server.run()
+    except lockstep_error as exc:
+        err = exc
+    finally:
+        server.close()
+        for f in fakes:
+            f.stop.set()
+        for t in threads:
+            t.join(2.0)
+    return stats, err

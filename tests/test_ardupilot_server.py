@@ -16,13 +16,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import serve_fakes
 
 from ground.ardupilot_sim_config import ArduPilotSimConfig, load_ardupilot_sim
 from ground.config import load_vehicle
 from ground.scenario import load_scenario
 from mavlink_bridge.ardupilot_json import servo_packet
 from sim_plant.ardupilot_server import ArduPilotJsonServer, JsonLockstepError
-from ycable.launcher.children import free_ports
+from ycable.launcher.children import free_ports, port_free
 
 pytestmark = pytest.mark.network  # UDP on loopback in the test process
 
@@ -75,7 +76,7 @@ def fly(tmp_path: Path, policy: Policy, duration_s: float, lockstep_timeout_s: f
         ) -> tuple[dict[str, object], list[FakeArduPilot], ArduPilotJsonServer, BaseException | None]:  # fmt: skip
     base = free_ports(1)[0]
     cfg = ArduPilotSimConfig(base_port=base)
-    while any(not _free(cfg.port(i)) for i in (0, 1)):
+    while any(not port_free(cfg.port(i), socket.SOCK_DGRAM) for i in (0, 1)):
         base = free_ports(1)[0]
         cfg = ArduPilotSimConfig(base_port=base)
     server = ArduPilotJsonServer(load_scenario("scenario1"), load_vehicle(), cfg, (0, 1), tmp_path, speed=50.0,
@@ -83,31 +84,8 @@ def fly(tmp_path: Path, policy: Policy, duration_s: float, lockstep_timeout_s: f
                                  lockstep_timeout_s=lockstep_timeout_s)  # fmt: skip
     fakes = [FakeArduPilot(i, cfg.port(i), policy, resend_frame=resend_frame if i == 0 else None,
                            garbage_at=garbage_at if i == 0 else None) for i in (0, 1)]  # fmt: skip
-    threads = [threading.Thread(target=f.run, daemon=True) for f in fakes]
-    for t in threads:
-        t.start()
-    err: BaseException | None = None
-    stats: dict[str, object] = {}
-    try:
-        stats = server.run()
-    except JsonLockstepError as exc:
-        err = exc
-    finally:
-        server.close()
-        for f in fakes:
-            f.stop.set()
-        for t in threads:
-            t.join(2.0)
+    stats, err = serve_fakes(server, fakes, JsonLockstepError)
     return stats, fakes, server, err
-
-
-def _free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
 
 
 def pwm(motors: int, gripper: int = 1500) -> list[int]:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import signal
 import subprocess
 import sys
 import threading
@@ -32,6 +31,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from ground.config import load_gains
 from mavlink_bridge.params import FORM_L, ParamTable
+from ycable.launcher.children import stop_group
 from ycable.launcher.sitl import SitlRun, run_sitl
 
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"  # installed by the Makefile (pip --no-deps MAVProxy)
@@ -82,16 +82,7 @@ def start_mavproxy(port: int, work: Path) -> subprocess.Popen[bytes]:
 
 def stop(proc: subprocess.Popen[bytes]) -> None:
     """SIGTERM (MAVProxy shuts down cleanly), then SIGKILL; to its process group, so nothing is left behind."""
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            return
-        try:
-            proc.wait(STOP_GRACE_S)
-            return
-        except subprocess.TimeoutExpired:
-            continue
+    stop_group(proc, STOP_GRACE_S)
 
 
 def saved_parm_files(work: Path) -> set[str]:

@@ -235,3 +235,12 @@ def test_a_hand_back_mode_that_follows_the_sticks_is_refused(tmp_path: Path, mod
     the mode we fly in, no hold."""
     err = load_error(variant(tmp_path, "hold_mode", mode))
     assert err.key == "ardupilot.hold_mode" and "BRAKE" in str(err) and "holds without a pilot" in str(err)
+
+
+def test_the_hold_modes_are_arducopters_numbers() -> None:
+    """ground/ does not import mavlink_bridge: its copy of the two mode numbers must agree with the dialect's."""
+    from ground.offboard_config import ARDUPILOT_HOLD_MODES
+    from mavlink_bridge.modes import COPTER_BRAKE, COPTER_GUIDED, copter_mode_name
+
+    assert set(ARDUPILOT_HOLD_MODES) == {COPTER_BRAKE, COPTER_GUIDED}
+    assert all(copter_mode_name(n) == name for n, name in ARDUPILOT_HOLD_MODES.items())

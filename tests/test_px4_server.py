@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import serve_fakes
 from pymavlink.dialects.v20 import common as mavlink
 
 from ground.config import load_gains, load_vehicle
@@ -110,21 +111,7 @@ def fly(tmp_path: Path, policy: Policy, duration_s: float, mocap: bool = False, 
     server = Px4PlantServer(sc, load_vehicle(), load_gains(), sitl, tmp_path, load_px4_sim(), duration_s, 50.0,
                             mocap_cfg)  # fmt: skip
     fakes = [FakePx4(i, sitl.hil_ports[i], policy) for i in (0, 1)]
-    threads = [threading.Thread(target=f.run, daemon=True) for f in fakes]
-    for t in threads:
-        t.start()
-    error: BaseException | None = None
-    stats: dict[str, object] = {}
-    try:
-        stats = server.run()
-    except LockstepError as exc:
-        error = exc
-    finally:
-        server.close()
-        for f in fakes:
-            f.stop.set()
-        for t in threads:
-            t.join(2.0)
+    stats, error = serve_fakes(server, fakes, LockstepError)
     return stats, fakes, server, error
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -142,16 +143,23 @@ def _sitl_offboard(args: argparse.Namespace, setup: Setup) -> int:
     return _report_sitl(result, out_dir, args, setup)
 
 
+def _autopilot_root(given: str | None, env: str, binary: Callable[[Path], object], missing: str) -> str:
+    """The autopilot checkout of ``--px4`` / ``--ardupilot`` (or the environment variable ``env``); a missing one
+    or one without its SITL build is a usage error (ValueError), before anything starts."""
+    root = given or os.environ.get(env, "")
+    if not root:
+        raise ValueError(missing)
+    try:
+        binary(Path(root))
+    except FileNotFoundError as exc:
+        raise ValueError(str(exc)) from None
+    return root
+
+
 def _sitl_px4(args: argparse.Namespace, setup: Setup) -> int:
     with user_input():
-        root = args.px4 or os.environ.get(PX4_DIR_ENV, "")
-        if not root:
-            raise ValueError(f"--px4 needs a PX4 checkout (or set {PX4_DIR_ENV}): PX4-Autopilot v1.16 built with "
-                             "`make px4_sitl_default`")  # fmt: skip
-        try:
-            px4_binary(Path(root))  # a missing build is a usage error, before anything starts
-        except FileNotFoundError as exc:
-            raise ValueError(str(exc)) from None
+        root = _autopilot_root(args.px4, PX4_DIR_ENV, px4_binary, f"--px4 needs a PX4 checkout (or set "
+                               f"{PX4_DIR_ENV}): PX4-Autopilot v1.16 built with `make px4_sitl_default`")  # fmt: skip
         if args.realtime or args.no_ude or args.epsilon is not None or args.offboard or args.autopilot != "px4":
             raise ValueError("--px4 flies ycable offboard on real PX4 with the configured gains: no --realtime, "
                              "--no-ude, --epsilon, --offboard or --autopilot")  # fmt: skip
@@ -183,14 +191,9 @@ def _sitl_px4(args: argparse.Namespace, setup: Setup) -> int:
 
 def _sitl_ardupilot(args: argparse.Namespace, setup: Setup) -> int:
     with user_input():
-        root = args.ardupilot or os.environ.get(ARDUPILOT_DIR_ENV, "")
-        if not root:
-            raise ValueError(f"--ardupilot needs an ArduPilot checkout (or set {ARDUPILOT_DIR_ENV}) built with "
-                             "`./waf configure --board sitl && ./waf copter`")  # fmt: skip
-        try:
-            arducopter_binary(Path(root))
-        except FileNotFoundError as exc:
-            raise ValueError(str(exc)) from None
+        root = _autopilot_root(args.ardupilot, ARDUPILOT_DIR_ENV, arducopter_binary, f"--ardupilot needs an "
+                               f"ArduPilot checkout (or set {ARDUPILOT_DIR_ENV}) built with `./waf configure "
+                               "--board sitl && ./waf copter`")  # fmt: skip
     label = "ardupilot-only" if args.ardupilot_only else "ardupilot"
     out_dir = prepare_out_dir(args.out, f"{setup.scenario.name}-{label}")
     how = "ArduCopter's own position control" if args.ardupilot_only else "ycable offboard on top"

@@ -10,7 +10,6 @@ and ``--home`` = the ground below its start point. It is stopped by its own proc
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import time
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Any
 from pymavlink import mavutil
 
 from mavlink_bridge.autopilot import decode_param_value
+from ycable.launcher.children import stop_group
 
 ARDUPILOT_DIR_ENV = "YCABLE_ARDUPILOT_DIR"
 BINARY = Path("build/sitl/bin/arducopter")
@@ -82,18 +82,7 @@ def start_arducopter(
 
 def stop_arducopter(proc: subprocess.Popen[bytes], timeout_s: float = STOP_TIMEOUT_S) -> None:
     """SIGTERM to its process group, SIGKILL after ``timeout_s``."""
-    if proc.poll() is not None:
-        return
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            return
-        try:
-            proc.wait(timeout_s)
-            return
-        except subprocess.TimeoutExpired:
-            continue
+    stop_group(proc, timeout_s)
 
 
 def connect(instance: int, timeout_s: float = 30.0) -> Any:
@@ -157,18 +146,17 @@ def close_gripper(conn: Any, sysid: int, timeout_s: float = 5.0) -> None:
     """MAV_CMD_DO_GRIPPER grab until ACCEPTED: the payload loaded (ArduPilot boots its gripper servo at
     GRIP_NEUTRAL, and a hook only opens on a release after a grab). RuntimeError if refused, TimeoutError."""
     deadline = time.monotonic() + timeout_s
-    next_send = 0.0
-    while (now := time.monotonic()) < deadline:
-        if now >= next_send:
-            conn.mav.command_long_send(sysid, 1, mavutil.mavlink.MAV_CMD_DO_GRIPPER, 0, 1.0,
-                                       float(mavutil.mavlink.GRIPPER_ACTION_GRAB), 0, 0, 0, 0, 0)  # fmt: skip
-            next_send = now + 1.0
-        m = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.1)
-        if m is not None and m.get_srcSystem() == sysid and m.command == mavutil.mavlink.MAV_CMD_DO_GRIPPER:
-            if m.result != mavutil.mavlink.MAV_RESULT_ACCEPTED:
-                raise RuntimeError(f"ArduCopter system {sysid} refused the gripper grab (MAV_RESULT {m.result})")
-            return
-    raise TimeoutError(f"ArduCopter system {sysid}: no answer to the gripper grab in {timeout_s:g} s")
+    while True:
+        try:
+            result = command(conn, sysid, mavutil.mavlink.MAV_CMD_DO_GRIPPER, 1.0,
+                             float(mavutil.mavlink.GRIPPER_ACTION_GRAB), timeout_s=1.0)  # fmt: skip
+        except TimeoutError:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"ArduCopter system {sysid}: no answer to the gripper grab in {timeout_s:g} s") from None
+            continue  # sent again, as before: a command on a busy link may go unanswered
+        if result != mavutil.mavlink.MAV_RESULT_ACCEPTED:
+            raise RuntimeError(f"ArduCopter system {sysid} refused the gripper grab (MAV_RESULT {result})")
+        return
 
 
 def local_position(conn: Any, sysid: int, timeout_s: float = 5.0) -> tuple[float, float, float]:

@@ -115,6 +115,23 @@ def stop_all(children: list[Child]) -> None:
         c.returncode = c.proc.returncode
 
 
+def stop_group(proc: subprocess.Popen[bytes], timeout_s: float) -> None:
+    """SIGTERM to the process group of ``proc`` (started with ``start_new_session``: its leader), SIGKILL after
+    ``timeout_s``: the autopilots' own threads and children go with it."""
+    if proc.poll() is not None:
+        return
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout_s)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
 def interrupt(c: Child, timeout_s: float) -> None:
     """Ctrl-C one process (its clean exit: hand back, write records); SIGTERM/SIGKILL if it hangs."""
     if c.proc.poll() is None:

@@ -29,6 +29,7 @@ from typing import Any
 from pymavlink import mavutil
 
 from mavlink_bridge.autopilot import decode_param_value, encode_param_value
+from ycable.launcher.children import stop_group
 
 PX4_DIR_ENV = "YCABLE_PX4_DIR"
 BUILD = Path("build/px4_sitl_default")
@@ -172,17 +173,7 @@ class Px4Instance:
 
 def stop_instance(proc: subprocess.Popen[bytes], instance: int, timeout_s: float = STOP_TIMEOUT_S) -> int:
     """SIGTERM to the instance's own process group, SIGKILL after ``timeout_s``; remove its socket file."""
-    if proc.poll() is None:
-        for sig in (signal.SIGTERM, signal.SIGKILL):
-            try:
-                os.killpg(proc.pid, sig)  # its own group: start_new_session made it the leader
-            except ProcessLookupError:
-                break
-            try:
-                proc.wait(timeout_s)
-                break
-            except subprocess.TimeoutExpired:
-                continue
+    stop_group(proc, timeout_s)
     socket_path(instance).unlink(missing_ok=True)
     return proc.returncode if proc.returncode is not None else -signal.SIGKILL
 

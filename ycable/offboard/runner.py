@@ -39,13 +39,14 @@ def run_controllers(
     while True:
         now_s = (time.monotonic() - wall0) * speed
         try:
-            for c in controllers:
-                if c.link.fatal:
-                    raise OffboardError(c.link.fatal)
-                if c.link.target is None and now_s > ocfg.heartbeat_wait_s:
-                    raise OffboardError(f"vehicle {c.vehicle_id}: no autopilot HEARTBEAT on {c.opts.vehicle_url} "
-                                        f"from system {c.link.sysid} within {ocfg.heartbeat_wait_s:g} s")  # fmt: skip
-                with whole_tick():
+            with whole_tick():  # once per tick for all controllers: two signal-mask calls, not four
+                for c in controllers:
+                    if c.link.fatal:
+                        raise OffboardError(c.link.fatal)
+                    if c.link.target is None and now_s > ocfg.heartbeat_wait_s:
+                        raise OffboardError(f"vehicle {c.vehicle_id}: no autopilot HEARTBEAT on "
+                                            f"{c.opts.vehicle_url} from system {c.link.sysid} within "
+                                            f"{ocfg.heartbeat_wait_s:g} s")  # fmt: skip
                     c.tick(now_s, speed)
             stopping = stopping_since is not None
             done = all(
