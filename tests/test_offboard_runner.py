@@ -63,29 +63,30 @@ def test_an_unexpected_error_in_the_loop_hands_both_vehicles_back_to_hold(tmp_pa
 
 
 def test_a_stop_signal_waits_for_the_end_of_the_tick() -> None:
-    """A SIGTERM arriving inside a tick is delivered when the tick is done, never in its middle (a hand-back
-    torn between the supervisor's decision and its hold command once left a vehicle on its last setpoint for a
-    retry period, and the pair drifted apart)."""
+    """A SIGTERM arriving inside a tick is only a request, taken between ticks, never an exception in the tick's
+    middle (a hand-back torn between the supervisor's decision and its hold command once left a vehicle on its
+    last setpoint for a retry period, and the pair drifted apart); also with other threads running, as Zenoh's
+    are (a signal mask in the main thread did not defer the handler then). A second signal leaves at once."""
     import os
     import signal as sig
+    import threading
 
-    from ycable.offboard.runner import whole_tick
+    from ycable.offboard.runner import StopRequests
 
-    class Stopped(Exception):
-        pass
-
-    def raise_stopped(signum: int, frame: object) -> None:
-        raise Stopped
-
-    previous = sig.signal(sig.SIGTERM, raise_stopped)
-    done = []
+    busy = threading.Event()
+    worker = threading.Thread(target=busy.wait, daemon=True)  # a thread the kernel may hand the signal to
+    worker.start()
+    previous = sig.getsignal(sig.SIGTERM)
     try:
-        with pytest.raises(Stopped):
-            with whole_tick():
+        with StopRequests() as stops:
+            os.kill(os.getpid(), sig.SIGTERM)
+            for _ in range(100_000):  # bytecode after the signal: a raising handler would have run by now
+                pass
+            assert stops.requested  # asked for, nothing raised inside the "tick"
+            with pytest.raises(KeyboardInterrupt):
                 os.kill(os.getpid(), sig.SIGTERM)
-                for _ in range(1000):  # bytecode after the signal: a handler would have run by now
+                for _ in range(100_000):
                     pass
-                done.append("the whole tick")
-        assert done == ["the whole tick"]
+        assert sig.getsignal(sig.SIGTERM) is previous  # the process's own handlers are back
     finally:
-        sig.signal(sig.SIGTERM, previous)
+        busy.set()

@@ -152,7 +152,9 @@ def close_gripper(conn: Any, sysid: int, timeout_s: float = 5.0) -> None:
                              float(mavutil.mavlink.GRIPPER_ACTION_GRAB), timeout_s=1.0)  # fmt: skip
         except TimeoutError:
             if time.monotonic() > deadline:
-                raise TimeoutError(f"ArduCopter system {sysid}: no answer to the gripper grab in {timeout_s:g} s") from None
+                raise TimeoutError(
+                    f"ArduCopter system {sysid}: no answer to the gripper grab in {timeout_s:g} s"
+                ) from None
             continue  # sent again, as before: a command on a busy link may go unanswered
         if result != mavutil.mavlink.MAV_RESULT_ACCEPTED:
             raise RuntimeError(f"ArduCopter system {sysid} refused the gripper grab (MAV_RESULT {result})")

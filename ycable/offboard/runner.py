@@ -10,9 +10,8 @@ from __future__ import annotations
 
 import logging
 import signal
+import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 from flightstack.offboard_supervisor import CMD_HOLD, STOPPED, Phase, clean_end
 from ground.offboard_config import OffboardConfig
@@ -30,6 +29,12 @@ def run_controllers(
     autopilot has left OFFBOARD (or gave up being asked), so a clean exit always leaves the vehicles
     in their own hold. Returns the exit code.
     """
+    with StopRequests() as stops:
+        return _loop(controllers, ocfg, speed, stop_after_s, stops)
+
+
+def _loop(controllers: list[VehicleController], ocfg: OffboardConfig, speed: float, stop_after_s: float | None,
+          stops: StopRequests) -> int:  # fmt: skip
     period = 1.0 / ocfg.setpoint_hz
     stop_grace_s = 2.0 * ocfg.mode_retry_s * ocfg.mode_attempts
     wall0 = time.monotonic()
@@ -39,15 +44,15 @@ def run_controllers(
     while True:
         now_s = (time.monotonic() - wall0) * speed
         try:
-            with whole_tick():  # once per tick for all controllers: two signal-mask calls, not four
-                for c in controllers:
-                    if c.link.fatal:
-                        raise OffboardError(c.link.fatal)
-                    if c.link.target is None and now_s > ocfg.heartbeat_wait_s:
-                        raise OffboardError(f"vehicle {c.vehicle_id}: no autopilot HEARTBEAT on "
-                                            f"{c.opts.vehicle_url} from system {c.link.sysid} within "
-                                            f"{ocfg.heartbeat_wait_s:g} s")  # fmt: skip
-                    c.tick(now_s, speed)
+            if stops.requested and stopping_since is None:
+                raise KeyboardInterrupt  # a Ctrl-C / SIGTERM since the last tick: taken here, between ticks
+            for c in controllers:
+                if c.link.fatal:
+                    raise OffboardError(c.link.fatal)
+                if c.link.target is None and now_s > ocfg.heartbeat_wait_s:
+                    raise OffboardError(f"vehicle {c.vehicle_id}: no autopilot HEARTBEAT on {c.opts.vehicle_url} "
+                                        f"from system {c.link.sysid} within {ocfg.heartbeat_wait_s:g} s")  # fmt: skip
+                c.tick(now_s, speed)
             stopping = stopping_since is not None
             done = all(
                 (c.sup.phase == Phase.HANDED_BACK and c.sup.hold_confirmed) or (stopping and c.link.target is None)
@@ -90,19 +95,35 @@ def run_controllers(
     return code
 
 
-STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
-@contextmanager
-def whole_tick() -> Iterator[None]:
-    """Ctrl-C and SIGTERM wait until the tick is done: raised inside it (they unwind as KeyboardInterrupt /
-    SystemExit), they tore a tick between the supervisor's decision and the command it decided (a hand-back
-    whose hold command then went out a retry period late, while the vehicle flew its last setpoint)."""
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)  # a pending stop is delivered here, between ticks
+class StopRequests:
+    """While the controllers fly, the first Ctrl-C or SIGTERM only asks for a stop, which the loop takes
+    between ticks; a second one leaves at once (KeyboardInterrupt). Raised inside a tick, a stop tore it
+    between the supervisor's decision and the command it decided: a hand-back whose hold command then went
+    out a retry period late while the vehicle flew its last setpoint. (Masking the signals in the main thread
+    does not defer Python's handler: with Zenoh's threads running, the kernel hands the signal to one of
+    them and the handler still runs in the main thread at once.) Outside the main thread, where Python
+    installs no handlers, nothing changes."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, object] = {}
+
+    def __enter__(self) -> StopRequests:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {sig: signal.signal(sig, self._on_signal) for sig in STOP_SIGNALS}
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)  # type: ignore[arg-type]
+
+    def _on_signal(self, signum: int, frame: object) -> None:
+        if self.requested:
+            raise KeyboardInterrupt  # the second one: leave now
+        self.requested = True
 
 
 def emergency_hold(controllers: list[VehicleController], ocfg: OffboardConfig) -> None:
