@@ -41,7 +41,7 @@ class OffboardConfig:
     setpoint_hz: float = 50.0
     component_id: int = 191
     heartbeat_wait_s: float = 30.0
-    autopilot_heartbeat_hz: float = 50.0  # the autopilot's HEARTBEAT asked at this rate: a disarm seen within 1 / this
+    autopilot_heartbeat_hz: float = 50.0  # ArduPilot's HEARTBEAT asked at this rate (PX4 refuses it)
     ude_min_ticks: float = 4.0
     stream_rates_hz: tuple[tuple[str, float], ...] = (("LOCAL_POSITION_NED", 50.0), ("ATTITUDE_QUATERNION", 50.0))
     min_rate_fraction: float = 0.6

@@ -76,6 +76,12 @@ class Dialect:
         return self.name == "px4"
 
     @property
+    def heartbeat_rate_settable(self) -> bool:
+        """ArduPilot takes MAV_CMD_SET_MESSAGE_INTERVAL for HEARTBEAT; PX4 v1.16 refuses it (MAV_RESULT_FAILED,
+        measured on its SITL): its HEARTBEAT stays at 1 Hz."""
+        return self.name == "ardupilot"
+
+    @property
     def params_bytewise(self) -> bool:
         """PX4 sends an INT32 parameter's bits in PARAM_VALUE's float (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_
         BYTEWISE); ArduPilot sends the number itself (PARAM_ENCODE_C_CAST)."""

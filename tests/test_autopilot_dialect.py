@@ -45,6 +45,7 @@ def test_ardupilot_mode_params() -> None:
     assert Dialect("ardupilot", hold_mode=4).hold_params() == (1.0, 4.0, 0.0)  # GUIDED
     assert APM.guided_params() == (1.0, 4.0, 0.0)
     assert not APM.streams_before_switch and PX4.streams_before_switch
+    assert APM.heartbeat_rate_settable and not PX4.heartbeat_rate_settable  # PX4 v1.16 refuses the interval
 
 
 @pytest.mark.parametrize(

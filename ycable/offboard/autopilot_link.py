@@ -344,11 +344,12 @@ class AutopilotLink:
 
     def request_intervals(self) -> None:
         assert self.target is not None
-        # HEARTBEAT faster than its stock 1 Hz: it carries armed and mode, so a disarm or a failsafe's mode
-        # change ends our control within 1 / autopilot_heartbeat_hz (PX4 and ArduPilot both take the interval)
-        heartbeat_us = 1e6 / self.ocfg.autopilot_heartbeat_hz
-        self.send(ap.command_long(*self.target, M.MAV_CMD_SET_MESSAGE_INTERVAL, (0.0, heartbeat_us)))
-        self.counts["interval_requests"] += 1
+        if self.dialect.heartbeat_rate_settable:
+            # HEARTBEAT faster than its stock 1 Hz: it carries armed and mode, so a disarm or a failsafe's mode
+            # change ends our control within 1 / autopilot_heartbeat_hz (PX4 refuses the interval: 1 Hz there)
+            heartbeat_us = 1e6 / self.ocfg.autopilot_heartbeat_hz
+            self.send(ap.command_long(*self.target, M.MAV_CMD_SET_MESSAGE_INTERVAL, (0.0, heartbeat_us)))
+            self.counts["interval_requests"] += 1
         for name, hz in self.ocfg.stream_rates_hz:
             msg_id = getattr(M, f"MAVLINK_MSG_ID_{name}")
             self.send(ap.command_long(*self.target, M.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz)))
