@@ -55,8 +55,14 @@ D_DRAG1 = 19  # 19..21: air drag on vehicle 1, NED [N]
 D_DRAG2 = 22  # 22..24
 DIAG_SIZE = 25
 
-# --- rk4_steps status -----------------------------------------------------------------------------
+# --- rk4_steps status, and payload_kinematics' geometry status ----------------------------------
 STATUS_OK, STATUS_NON_FINITE, STATUS_CABLE_LIMIT = 0, 1, 2
+STATUS_COINCIDENT = 3  # the vehicles at one point: the line AB, and so the frame L_1, is undefined
+STATUS_STACKED = 4  # one vehicle straight above the other: the heading delta of AB is undefined
+STATUS_PAYLOAD_AT_KNOT = 5  # r = c + l cos(beta) = 0: the payload on the line AB, alpha undefined
+# A geometry this close to a singularity is outside the model's domain (relative to the lengths
+# involved); the kernels stop there instead of dividing by a vanishing quantity.
+GEOMETRY_EPS = 1e-6
 
 
 @njit(cache=True)
@@ -79,7 +85,7 @@ def payload_kinematics(
     l: float,
     lq: float,
     out: np.ndarray,
-) -> None:
+) -> int:
     """Payload position/velocity and the affine map of its acceleration (docs/model.md, K1-K6).
 
     The payload sits at p = O + R_F(delta, gamma) p_F(alpha, beta, L) with O the vehicles' midpoint,
@@ -90,13 +96,29 @@ def payload_kinematics(
     ``out`` (length 46) receives: p[0:3], v_p[3:6], n_c[6:9] (unit, payload to knot), Ja[9:12],
     Jb[12:15], JP1[15:24] (row-major 3x3), JP2[24:33], h[33:36], L[36], delta[37], gamma[38],
     lambda/2 [39], r [40].
+
+    Returns STATUS_OK, or the reason the geometry is outside the model's domain (STATUS_COINCIDENT,
+    STATUS_STACKED, STATUS_CABLE_LIMIT, STATUS_PAYLOAD_AT_KNOT; non-finite inputs give
+    STATUS_NON_FINITE): then ``out`` is left as it was and nothing is divided by a vanishing length.
     """
     dx = P1[0] - P2[0]
     dy = P1[1] - P2[1]
     dz = P1[2] - P2[2]
     L = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if not (math.isfinite(L) and math.isfinite(alpha) and math.isfinite(beta)):
+        return STATUS_NON_FINITE
+    if L <= GEOMETRY_EPS * lq:
+        return STATUS_COINCIDENT
+    if L >= 2.0 * lq * (1.0 - GEOMETRY_EPS):
+        return STATUS_CABLE_LIMIT
     nx, ny, nz = dx / L, dy / L, dz / L
     cg = math.sqrt(nx * nx + ny * ny)
+    if cg <= GEOMETRY_EPS:
+        return STATUS_STACKED
+    c = math.sqrt(lq * lq - 0.25 * L * L)  # knot below the midpoint, (15)
+    r = c + l * math.cos(beta)
+    if r <= GEOMETRY_EPS * (lq + l):
+        return STATUS_PAYLOAD_AT_KNOT
     sg = nz
     delta = math.atan2(-nx, ny)
     cd, sd = math.cos(delta), math.sin(delta)
@@ -129,13 +151,11 @@ def payload_kinematics(
     awy = ddd_b * sg + dd * gd * cg
     awz = ddd_b * cg - dd * gd * sg
 
-    # payload in F
-    c = math.sqrt(lq * lq - 0.25 * L * L)  # knot below the midpoint, (15)
+    # payload in F (c and r are computed above)
     c_L = -L / (4.0 * c)
     c_LL = -1.0 / (4.0 * c) - L * L / (16.0 * c * c * c)
     sa, ca = math.sin(alpha), math.cos(alpha)
     sb, cb = math.sin(beta), math.cos(beta)
-    r = c + l * cb
     pfx, pfy, pfz = r * sa, -l * sb, r * ca
     # partial derivatives of p_F
     pa = (r * ca, 0.0, -r * sa)
@@ -197,11 +217,18 @@ def payload_kinematics(
     out[38] = math.asin(sg)
     out[39] = math.asin(min(1.0, 0.5 * L / lq))
     out[40] = r
+    return STATUS_OK
 
 
 @njit(cache=True)
-def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray, diag: np.ndarray) -> None:
-    """dy/dt of the whole system for rotor-speed commands w_cmd[8] (vehicle 1 then 2) [rad/s]."""
+def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray, diag: np.ndarray) -> int:
+    """dy/dt of the whole system for rotor-speed commands w_cmd[8] (vehicle 1 then 2) [rad/s].
+
+    Returns the payload geometry's status (payload_kinematics). Outside the domain, with the payload
+    attached, dy and diag are not meaningful and the caller must not use them. After the release the
+    payload carries no force, so a geometry the model cannot describe only makes the (notional)
+    payload position and velocity NaN; the status is then STATUS_OK.
+    """
     mq = prm[P_MQ]
     mp = prm[P_MP]
     g = prm[P_G]
@@ -233,7 +260,11 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
     P1 = y[0:3]
     P2 = y[QUAD_STRIDE : QUAD_STRIDE + 3]
     alpha, beta, dalpha, dbeta = y[PAYLOAD], y[PAYLOAD + 1], y[PAYLOAD + 2], y[PAYLOAD + 3]
-    payload_kinematics(P1, P2, V_ned[0], V_ned[1], alpha, beta, dalpha, dbeta, prm[P_L], prm[P_LQ], pk)
+    geometry = payload_kinematics(P1, P2, V_ned[0], V_ned[1], alpha, beta, dalpha, dbeta, prm[P_L], prm[P_LQ], pk)
+    if geometry != STATUS_OK:
+        if not released:
+            return geometry
+        pk[0:6] = np.nan
     Tp = 0.0
     if released:
         for i in range(2):
@@ -339,6 +370,7 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
         diag[D_ACC2 + k] = acc[1, k]
         diag[D_DRAG1 + k] = drag[0, k]
         diag[D_DRAG2 + k] = drag[1, k]
+    return STATUS_OK
 
 
 @njit(cache=True)
@@ -347,9 +379,11 @@ def rk4_steps(
 ) -> tuple[float, int]:
     """Advance y in place by n fixed RK4 steps of dt with rotor commands held.
 
-    Returns (min T_p seen, status): status STATUS_OK, or STATUS_NON_FINITE / STATUS_CABLE_LIMIT when a
-    step would leave the model's domain (the vehicles at 2 l_q apart make the knot geometry singular);
-    then y is left at the last good step. ``diag`` holds the diagnostics of the final state.
+    Returns (min T_p seen, status): status STATUS_OK, or why a step would leave the model's domain:
+    STATUS_NON_FINITE, or a geometry status of payload_kinematics (the vehicles 2 l_q apart, at one
+    point or stacked, the payload on the line AB), checked at every RK stage, since a stage's state
+    can leave the domain when the step's ends do not. Then y is left at the last good step. ``diag``
+    holds the diagnostics of the final state (of the last good one after a fault).
     """
     k1 = np.empty(STATE_SIZE)
     k2 = np.empty(STATE_SIZE)
@@ -362,35 +396,43 @@ def rk4_steps(
         for i in range(2):
             for j in range(4):
                 y[QUAD_STRIDE * i + ROTOR + j] = w_cmd[4 * i + j]
-    status = STATUS_OK
-    limit = (2.0 * prm[P_LQ] * (1.0 - 1e-6)) ** 2
+    status = derivative(y, w_cmd, prm, k1, d)  # the start must be inside the domain too
     for _ in range(n):
-        derivative(y, w_cmd, prm, k1, d)
+        if status != STATUS_OK:
+            break
         if d[D_TENSION] < min_tp:
             min_tp = d[D_TENSION]
         for m in range(STATE_SIZE):
             tmp[m] = y[m] + 0.5 * dt * k1[m]
-        derivative(tmp, w_cmd, prm, k2, d)
+        status = derivative(tmp, w_cmd, prm, k2, d)
+        if status != STATUS_OK:
+            break
         for m in range(STATE_SIZE):
             tmp[m] = y[m] + 0.5 * dt * k2[m]
-        derivative(tmp, w_cmd, prm, k3, d)
+        status = derivative(tmp, w_cmd, prm, k3, d)
+        if status != STATUS_OK:
+            break
         for m in range(STATE_SIZE):
             tmp[m] = y[m] + dt * k3[m]
-        derivative(tmp, w_cmd, prm, k4, d)
+        status = derivative(tmp, w_cmd, prm, k4, d)
+        if status != STATUS_OK:
+            break
         for m in range(STATE_SIZE):
             tmp[m] = y[m] + dt / 6.0 * (k1[m] + 2.0 * k2[m] + 2.0 * k3[m] + k4[m])
         for m in range(STATE_SIZE):
             if not math.isfinite(tmp[m]):
                 status = STATUS_NON_FINITE
-        dist2 = 0.0
-        for k in range(3):
-            dist2 += (tmp[k] - tmp[QUAD_STRIDE + k]) ** 2
-        if status == STATUS_OK and dist2 >= limit and prm[P_RELEASED] < 0.5:
-            status = STATUS_CABLE_LIMIT
+        if status != STATUS_OK:
+            break
+        # the new state's own derivative is the next step's k1 (the same call the old loop made)
+        status = derivative(tmp, w_cmd, prm, k1, d)
         if status != STATUS_OK:
             break
         y[:] = tmp
-    derivative(y, w_cmd, prm, k1, diag)
+    if status == STATUS_OK:
+        diag[:] = d  # the last evaluation was at y itself
+    elif derivative(y, w_cmd, prm, k1, diag) != STATUS_OK:  # the last good state's diagnostics
+        return min_tp, status  # the start itself was outside the domain: diag left as it was
     if diag[D_TENSION] < min_tp:
         min_tp = diag[D_TENSION]
     return min_tp, status

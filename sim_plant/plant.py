@@ -22,6 +22,10 @@ log = logging.getLogger("sim_plant")
 FAULT_REASONS = {
     dyn.STATUS_NON_FINITE: "the state became non-finite",
     dyn.STATUS_CABLE_LIMIT: "the vehicles reached 2 l_q apart: the Y-cable geometry is singular there",
+    dyn.STATUS_COINCIDENT: "the vehicles reached one point: the line between them, and the cable frame, is undefined",
+    dyn.STATUS_STACKED: "one vehicle is straight above the other: the cable plane's heading delta is undefined",
+    dyn.STATUS_PAYLOAD_AT_KNOT: "the payload reached the line between the vehicles (r = c + l cos beta = 0): "
+    "the swing angle alpha is undefined",
 }
 
 
@@ -98,7 +102,10 @@ class Plant:
         self._scratch = np.zeros((3, 3))
         self._rot = np.zeros((3, 3))
         self.hover_command = hover_w / vehicle.rotor.max_speed_rad_s
-        self._refresh()
+        status = self._refresh()
+        if status != dyn.STATUS_OK:
+            raise ValueError(f"the initial positions {pos1_ned_m}, {pos2_ned_m} are outside the model's domain: "
+                             f"{FAULT_REASONS[status]}")  # fmt: skip
 
     # -- inputs ---------------------------------------------------------------------------------
     def set_motor_commands(self, vehicle_index: int, commands: np.ndarray) -> None:
@@ -186,8 +193,9 @@ class Plant:
                 self.slack_time_s += n * self.dt_s
             self._slack = slack
 
-    def _refresh(self) -> None:
-        dyn.rk4_steps(self.y, self.w_cmd, self.prm, self.dt_s, 0, self.diag)
+    def _refresh(self) -> int:
+        """Recompute the diagnostics of the current state; its domain status (dynamics.STATUS_*)."""
+        return dyn.rk4_steps(self.y, self.w_cmd, self.prm, self.dt_s, 0, self.diag)[1]
 
     # -- outputs --------------------------------------------------------------------------------
     @property

@@ -843,3 +843,65 @@ def test_vehicles_pulled_to_the_cable_limit_raise_a_fault_not_nan() -> None:
             p.step(1)
     assert np.isfinite(p.y).all()
     assert np.linalg.norm(p.pos_ned(0) - p.pos_ned(1)) < 2 * load_vehicle().upper_cable_m
+
+
+# ------------------------------------------------------------------------------------------------
+# the model's domain: every singular geometry is a reported fault, never a division by zero or a NaN
+
+
+def test_a_step_whose_rk_stage_crosses_the_cable_limit_is_refused_with_that_reason() -> None:
+    """The vehicles 0.5 mm inside 2 l_q, separating at 1 m/s, with a 10 ms step: RK4's second stage is
+    already beyond the limit (c = sqrt(l_q^2 - L^2/4) of a negative number) although the step starts
+    inside. The step must be refused as the cable limit, with y untouched; a check of the step's ends
+    alone let the NaN of that stage through and reported a non-finite state instead."""
+    prm = param_vector(frictionless())
+    half = LQ - 0.25e-3
+    y = make_state((0.0, half, -5.0), (0.0, -half, -5.0), vel_ned=((0.0, 0.5, 0.0), (0.0, -0.5, 0.0)))
+    y0 = y.copy()
+    diag = np.zeros(dyn.DIAG_SIZE)
+    _, status = dyn.rk4_steps(y, np.zeros(8), prm, 1e-2, 1, diag)
+    assert status == dyn.STATUS_CABLE_LIMIT
+    np.testing.assert_array_equal(y, y0)
+    assert np.isfinite(diag).all()
+
+
+@pytest.mark.parametrize(
+    ("p2", "swing", "status"),
+    [
+        ((0.0, 0.0, -5.0), (0.0, 0.0, 0.0, 0.0), dyn.STATUS_COINCIDENT),  # both vehicles at one point
+        ((0.0, 0.0, -4.5), (0.0, 0.0, 0.0, 0.0), dyn.STATUS_STACKED),  # vehicle 2 0.5 m below vehicle 1
+        # L = 1 m: c = sqrt(l_q^2 - 1/4) = 0.4999 m, and beta with l cos(beta) = -c puts the payload on AB
+        ((0.0, -1.0, -5.0), (0.0, math.acos(-math.sqrt(LQ**2 - 0.25) / L_LOW), 0.0, 0.0), dyn.STATUS_PAYLOAD_AT_KNOT),
+    ],
+)
+def test_each_singular_geometry_is_its_own_status_and_the_plant_refuses_to_start_there(p2, swing, status) -> None:
+    """payload_kinematics divides by L, by L cos(gamma) and by r = c + l cos(beta); at each of those zeros
+    the kernel used to raise ZeroDivisionError (a plant server's loop died with it). Now each is a status
+    with its own reason, y stays as it was, and a Plant cannot be built in such a state."""
+    from sim_plant.plant import FAULT_REASONS
+
+    prm = param_vector(frictionless())
+    y = make_state((0.0, 0.0, -5.0), p2, swing=swing)
+    y0 = y.copy()
+    _, got = dyn.rk4_steps(y, np.zeros(8), prm, 1e-3, 5, np.zeros(dyn.DIAG_SIZE))
+    assert got == status
+    np.testing.assert_array_equal(y, y0)
+    if swing == (0.0, 0.0, 0.0, 0.0):
+        with pytest.raises(ValueError, match="outside the model's domain") as info:
+            Plant(load_vehicle(), (0.0, 0.0, -5.0), p2)
+        assert FAULT_REASONS[status] in str(info.value)
+
+
+def test_after_the_release_the_vehicles_may_meet_and_part_freely() -> None:
+    """Released, the cables carry no force: vehicles 2 l_q apart or at one point are no fault, only the
+    (notional) payload position is undefined (NaN); the vehicles' states stay finite."""
+    prm = param_vector(frictionless())
+    prm[dyn.P_RELEASED] = 1.0
+    for p2 in ((0.0, 0.0, -5.0), (0.0, -3.0, -5.0)):
+        y = make_state((0.0, 0.0, -5.0), p2, vel_ned=((0.0, 0.3, 0.0), (0.0, -0.3, 0.0)))
+        diag = np.zeros(dyn.DIAG_SIZE)
+        _, status = dyn.rk4_steps(y, np.zeros(8), prm, 1e-3, 10, diag)
+        assert status == dyn.STATUS_OK
+        assert np.isfinite(y).all()
+        assert y[1] == pytest.approx(0.003, abs=1e-9)  # vehicle 1 moved on at 0.3 m/s (free fall is along z)
+    assert np.isnan(diag[dyn.D_PAYLOAD_POS : dyn.D_PAYLOAD_POS + 3]).all()

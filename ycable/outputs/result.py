@@ -149,5 +149,7 @@ def corridor_clearance(res: RunResult, sc: Scenario) -> float:
             d = _dist_point_polyline(res.col(f"q{i}_x_m"), res.col(f"q{i}_y_m"), wall.points)
             gaps.append(float(np.min(d)) - sc.vehicle_radius_m)
         d = _dist_point_polyline(res.col("payload_x_m"), res.col("payload_y_m"), wall.points)
-        gaps.append(float(np.min(d)))
+        d = d[np.isfinite(d)]  # after a release the payload's position can be undefined (NaN)
+        if d.size:
+            gaps.append(float(np.min(d)))
     return min(gaps)
