@@ -10,17 +10,19 @@ the configured rate and acceleration limits hold, so xi_1d'', L_d'' and delta_d'
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 
 import numpy as np
 
 from flightstack.external_reference import ExternalReference
 from flightstack.trajectory import Trajectory
+from ground.config import VehicleParams
 from ground.reference import CH_L, CH_X, CH_Y, CH_YAW, CH_Z
 
 PEAK_RATE = 1.875  # a quintic rest-to-rest move of size d over T peaks at 1.875 d/T ...
 PEAK_ACC = 5.7735  # ... and at 5.7735 d/T^2 in acceleration
+_DEFAULT_FORMATION_M = VehicleParams().formation_size_bounds_m
 
 
 class Mode(Enum):
@@ -33,7 +35,9 @@ class Mode(Enum):
 
 @dataclass(frozen=True)
 class CommandLimits:
-    """Rate and acceleration limits of commanded changes (parameters FORM_* and MPC_*)."""
+    """Rate and acceleration limits of commanded changes (parameters FORM_* and MPC_*), and the formation
+    sizes a command may ask for: the vehicle's bounds (``for_vehicle``; the defaults are those of the
+    default ``VehicleParams``)."""
 
     size_rate_m_s: float = 0.05
     size_acc_m_s2: float = 0.05
@@ -41,9 +45,15 @@ class CommandLimits:
     yaw_acc_rad_s2: float = 0.2
     climb_rate_m_s: float = 0.5
     climb_acc_m_s2: float = 0.5
-    min_formation_m: float = 0.3
-    max_formation_m: float = 1.3
+    min_formation_m: float = _DEFAULT_FORMATION_M[0]
+    max_formation_m: float = _DEFAULT_FORMATION_M[1]
     ground_z_m: float = 0.0
+
+    @classmethod
+    def for_vehicle(cls, vehicle: VehicleParams) -> CommandLimits:
+        """The default rates with the formation bounds of ``vehicle`` (vehicle.toml)."""
+        lo, hi = vehicle.formation_size_bounds_m
+        return replace(cls(), min_formation_m=lo, max_formation_m=hi)
 
 
 class Quintic:
@@ -121,7 +131,8 @@ class Commander:
     def set_formation_size(self, t: float, size_m: float) -> tuple[bool, str]:
         lim = self.limits
         if not (math.isfinite(size_m) and lim.min_formation_m <= size_m <= lim.max_formation_m):
-            return False, f"formation size must be in [{lim.min_formation_m}, {lim.max_formation_m}] m, got {size_m}"
+            return False, (f"formation size must be in [{lim.min_formation_m:.4g}, {lim.max_formation_m:.4g}] m "
+                           f"(vehicle.toml), got {size_m}")  # fmt: skip
         p, v, a = self._last[CH_L]
         T = move_duration(size_m - p, v, lim.size_rate_m_s, lim.size_acc_m_s2)
         self._size = Quintic(t, p, v, a, size_m, T)

@@ -34,11 +34,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flightstack.trajectory import Trajectory
 from ground.geodesy import WGS84_A_M, geodetic_from_ned, ned_from_geodetic
 from ground.offboard_config import FrameConfig
 from ground.peer_packet import ACCURACY_UNKNOWN_M, FRAME_GPS, FRAME_MOCAP, FRAME_UNKNOWN, PeerPacket
-from ground.reference import CH_L
 
 # ESTIMATOR_STATUS flags (MAVLink ESTIMATOR_STATUS_FLAGS)
 ESTIMATOR_POS_HORIZ_ABS = 16
@@ -65,13 +63,6 @@ def gate_length_m(ld_min_m: float, ld_max_m: float, upper_cable_m: float) -> flo
             f"no frame gate possible: L_d in [{ld_min_m:g}, {ld_max_m:g}] m, 2 l_q = {2 * upper_cable_m:g} m"
         )
     return min(ld_min_m, margin)
-
-
-def formation_size_range(trajectory: Trajectory, duration_s: float, step_s: float = 0.05) -> tuple[float, float]:
-    """Smallest and largest L_d of vehicle 1's reference over the mission (sampled every ``step_s``)."""
-    n = max(1, int(math.ceil(duration_s / step_s)))
-    sizes = [float(trajectory.sample(min(k * step_s, duration_s))[CH_L, 0]) for k in range(n + 1)]
-    return min(sizes), max(sizes)
 
 
 def origin_quantization_m(lat_deg: float) -> tuple[float, float]:

@@ -13,10 +13,15 @@ i.e. the path is a circle of radius R flown along the formation's heading x_L1 (
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
-from ground.reference import CH_X, CH_Y, CH_YAW, CHANNELS, KIND_STEP, KINDS, ReferenceSpec
+from ground.config import VehicleParams
+from ground.config_file import ConfigError
+from ground.reference import CH_L, CH_X, CH_Y, CH_YAW, CHANNELS, KIND_STEP, KINDS, ReferenceSpec
+from ground.scenario import Scenario
 
 
 @njit(cache=True)
@@ -87,3 +92,33 @@ class Trajectory:
         """Return the (5, 3) array [x, y, z, yaw, L] x [value, rate, acceleration] at t_s (reused buffer)."""
         evaluate(t_s, self._initial, self._table, self.spec.orbit_radius_m, self.out)
         return self.out
+
+
+def formation_size_range(trajectory: Trajectory, duration_s: float, step_s: float = 0.05) -> tuple[float, float]:
+    """Smallest and largest L_d of vehicle 1's reference over the mission (sampled every ``step_s``)."""
+    n = max(1, int(math.ceil(duration_s / step_s)))
+    sizes = [float(trajectory.sample(min(k * step_s, duration_s))[CH_L, 0]) for k in range(n + 1)]
+    return min(sizes), max(sizes)
+
+
+def mission_trajectory(scenario: Scenario, vehicle: VehicleParams) -> Trajectory:
+    """Vehicle 1's mission reference, refused (ConfigError naming the scenario file) unless its formation
+    size L_d and the initial distance between the vehicles stay within the vehicle's formation bounds
+    (``VehicleParams.formation_size_bounds_m``) over the whole mission.
+
+    Every harness builds the mission through this function (in-process, SITL, offboard), so a scenario
+    that would take the cable to its singular geometry is refused before anything flies.
+    """
+    lo, hi = vehicle.formation_size_bounds_m
+    source = scenario.source or scenario.name
+    traj = Trajectory(scenario.reference)
+    ld_min, ld_max = formation_size_range(traj, scenario.duration_s)
+    if not (lo <= ld_min and ld_max <= hi):
+        raise ConfigError(source, "reference", f"the formation size L_d spans [{ld_min:.4g}, {ld_max:.4g}] m over "
+                          f"the mission; the vehicle allows [{lo:.4g}, {hi:.4g}] m (2 quadrotor.radius_m, 2 "
+                          f"upper_cable_m sin(payload.max_cable_angle_deg) in vehicle.toml)")  # fmt: skip
+    start_m = math.dist(scenario.pos1_ned_m, scenario.pos2_ned_m)
+    if not lo <= start_m <= hi:
+        raise ConfigError(source, "initial", f"the vehicles start {start_m:.4g} m apart; the vehicle allows "
+                          f"[{lo:.4g}, {hi:.4g}] m")  # fmt: skip
+    return traj

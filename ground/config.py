@@ -55,10 +55,22 @@ class VehicleParams:
     payload_drag_coeff_kg_m: float = 0.04
     gravity_m_s2: float = 9.8
     rotor: RotorParams = field(default_factory=RotorParams)
+    radius_m: float = 0.2  # the disc around a vehicle's rotors and propellers
+    max_cable_angle_deg: float = 70.0  # the most an upper cable may lean from the vertical in formation
 
     @property
     def max_thrust_n(self) -> float:
         return 4.0 * self.rotor.max_rotor_thrust_n
+
+    @property
+    def formation_size_bounds_m(self) -> tuple[float, float]:
+        """The formation sizes L the flight stacks accept: [2 radius, 2 l_q sin(max cable angle)] [m].
+
+        Below 2 radius the vehicles' discs overlap. Above, the upper cables lean further than the cable
+        angle allows: the knot nears the line between the vehicles, where (15) is singular at L = 2 l_q,
+        and each upper cable's tension m_p g / (2 cos(angle)) grows without bound (docs/model.md).
+        """
+        return 2.0 * self.radius_m, 2.0 * self.upper_cable_m * math.sin(math.radians(self.max_cable_angle_deg))
 
 
 def load_vehicle(path: str | Path | None = None) -> VehicleParams:
@@ -90,9 +102,15 @@ def load_vehicle(path: str | Path | None = None) -> VehicleParams:
             max_speed_rad_s=r.number("max_speed_rad_s", gt=0),
             time_constant_s=r.number("time_constant_s", gt=0),
         ),
+        radius_m=q.number("radius_m", gt=0),
+        max_cable_angle_deg=p.number("max_cable_angle_deg", gt=0, lt=90),
     )
     for t in (root, q, p, e, r):
         t.done()
+    lo, hi = vp.formation_size_bounds_m
+    if not lo < hi:
+        reach = f"the upper cables reach only {hi:g} m at payload.max_cable_angle_deg {vp.max_cable_angle_deg:g}"
+        raise q.error("radius_m", f"two vehicles of radius {vp.radius_m:g} m need L >= {lo:g} m, but {reach}")
     hover = (vp.mass_kg + 0.5 * vp.payload_mass_kg) * vp.gravity_m_s2
     if vp.max_thrust_n <= hover:
         raise r.error("thrust_coeff", f"max thrust {vp.max_thrust_n:.2f} N cannot lift {hover:.2f} N")

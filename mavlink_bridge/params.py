@@ -28,7 +28,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from ground.config import ETA_CHANNELS, XI_CHANNELS, Gains, check_stability_condition
+from ground.config import ETA_CHANNELS, XI_CHANNELS, Gains, VehicleParams, check_stability_condition
 from ground.config_file import ConfigError
 
 PARAM_ID_LEN = 16  # MAVLink param_id: char[16], not null-terminated when exactly 16 long
@@ -36,8 +36,7 @@ MAV_PARAM_TYPE_REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
 MIN_UDE_TICKS = 2.0  # epsilon * T* must span at least this many loop periods (dt/T <= 0.5)
 FORM_L = "FORM_L"
 DEFAULT_FORM_L_M = 1.0  # every scenario's initial formation size; reported until a getter is bound
-FORM_L_MIN_M = 0.2
-FORM_L_MAX_M = 1.4  # below 2 * upper cable (1.414 m), where the Y-cable model is singular
+DEFAULT_FORM_L_RANGE_M = VehicleParams().formation_size_bounds_m  # FORM_L's range: the vehicle's bounds
 QGC_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
 
 # ranges: the physical sanity window of each kind of parameter (Stability Condition 1 is checked apart)
@@ -147,8 +146,9 @@ def _channel_specs() -> list[ParamSpec]:
     return specs
 
 
-def build_specs(vehicle_id: int) -> list[ParamSpec]:
-    """The parameter list of vehicle ``vehicle_id`` in index order (PARAM_VALUE.param_index)."""
+def build_specs(vehicle_id: int, form_l_range_m: tuple[float, float] = DEFAULT_FORM_L_RANGE_M) -> list[ParamSpec]:
+    """The parameter list of vehicle ``vehicle_id`` in index order (PARAM_VALUE.param_index); FORM_L's range
+    is the vehicle's formation bounds (``VehicleParams.formation_size_bounds_m``)."""
     specs = [
         ParamSpec("UDE_EPS", "-", EPSILON_MIN, EPSILON_MAX, "UDE singular-perturbation parameter epsilon (59)",
                   _field_get("epsilon"), _field_put("epsilon")),
@@ -173,7 +173,7 @@ def build_specs(vehicle_id: int) -> list[ParamSpec]:
                   _field_get("max_thrust_ratio"), _field_put("max_thrust_ratio")),
     ]  # fmt: skip
     if vehicle_id == 1:
-        specs.append(ParamSpec(FORM_L, "m", FORM_L_MIN_M, FORM_L_MAX_M,
+        specs.append(ParamSpec(FORM_L, "m", form_l_range_m[0], form_l_range_m[1],
                                "formation size reference L_d (vehicle 1; read-only unless a setter is bound)",
                                None, None))  # fmt: skip
     return specs
@@ -221,12 +221,13 @@ class ParamTable:
         *,
         form_l_get: Callable[[], float] | None = None,
         form_l_set: Callable[[float], tuple[bool, str]] | None = None,
+        form_l_range_m: tuple[float, float] = DEFAULT_FORM_L_RANGE_M,
     ) -> None:
         if vehicle_id not in (1, 2):
             raise ValueError(f"vehicle_id must be 1 or 2, got {vehicle_id}")
         self.vehicle_id = vehicle_id
         self.gains = gains
-        self.specs = build_specs(vehicle_id)
+        self.specs = build_specs(vehicle_id, form_l_range_m)
         self._by_name = {s.name: s for s in self.specs}
         self._index = {s.name: i for i, s in enumerate(self.specs)}
         self._form_l_value = DEFAULT_FORM_L_M

@@ -281,6 +281,9 @@ def test_gains_tilt_limit_range(tmp_path: Path) -> None:
         ("payload", "lower_cable_m", "-0.5"),
         ("rotor", "model", '"electric"'),
         ("rotor", "max_speed_rad_s", "0"),
+        ("quadrotor", "radius_m", "0"),
+        ("payload", "max_cable_angle_deg", "90"),  # the upper cables straight: L = 2 l_q, the singular geometry
+        ("payload", "max_cable_angle_deg", "0"),
     ],
 )
 def test_vehicle_bad_value_names_key(tmp_path: Path, table: str, key: str, value: str) -> None:
@@ -307,6 +310,18 @@ def test_vehicle_unknown_key_and_missing_table(tmp_path: Path) -> None:
     _expect_error(load_vehicle, path, "payload.mas_kg")
     path = _write(tmp_path, "vehicle2.toml", _drop_table(VEHICLE_TEXT, "environment"))
     _expect_error(load_vehicle, path, "environment")
+
+
+def test_vehicle_formation_bounds_follow_the_cables_and_the_vehicle_size(tmp_path: Path) -> None:
+    """The formation sizes the stacks accept come from vehicle.toml: [2 radius, 2 l_q sin(max cable angle)]; a
+    vehicle too wide for its cables is refused, naming quadrotor.radius_m."""
+    lo, hi = load_vehicle().formation_size_bounds_m
+    assert lo == pytest.approx(0.4) and hi == pytest.approx(2 * 0.707 * math.sin(math.radians(70.0)))
+    short = load_vehicle(_write(tmp_path, "short.toml", _set_key(VEHICLE_TEXT, "payload", "upper_cable_m", "0.5")))
+    assert short.formation_size_bounds_m[1] == pytest.approx(math.sin(math.radians(70.0)))
+    wide = _write(tmp_path, "wide.toml", _set_key(VEHICLE_TEXT, "quadrotor", "radius_m", "0.7"))
+    err = _expect_error(load_vehicle, wide, "quadrotor.radius_m")
+    assert "1.4 m" in str(err) and "1.3287" in str(err)
 
 
 # ----------------------------------------------------------------------------------------------

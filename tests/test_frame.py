@@ -13,13 +13,12 @@ from flightstack.frame import (
     ESTIMATOR_POS_HORIZ_ABS,
     ESTIMATOR_POS_VERT_ABS,
     FormationFrame,
-    formation_size_range,
     gate_length_m,
     origin_quantization_m,
 )
 from flightstack.offboard_supervisor import Inputs, OffboardSupervisor, Phase
 from flightstack.telemetry_monitor import TelemetryMonitor
-from flightstack.trajectory import Trajectory
+from flightstack.trajectory import Trajectory, formation_size_range
 from flightstack.vehicle import Measurements
 from ground.geodesy import geodetic_from_ned, ned_from_geodetic
 from ground.offboard_config import FrameConfig

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from flightstack import laws
-from flightstack.commander import Commander
+from flightstack.commander import Commander, CommandLimits
 from flightstack.telemetry_view import StackTelemetry
-from flightstack.trajectory import Trajectory
+from flightstack.trajectory import mission_trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from ground.log_rows import STACK_ROW
 from ground.peer_packet import PeerPacket
@@ -80,9 +80,13 @@ class FlightStackProcess:
         self.timed_link = TimedLink(self.link)
         # vehicle 1 flies the scenario's mission through its commander (hold, take-off, land, formation
         # commands, and in real-time mode offboard setpoints); vehicle 2 never sees a reference
-        self.commander = Commander(Trajectory(cfgs.scenario.reference)) if self.vehicle_id == 1 else None
+        self.commander = (
+            Commander(mission_trajectory(cfgs.scenario, cfgs.vehicle), CommandLimits.for_vehicle(cfgs.vehicle))
+            if self.vehicle_id == 1
+            else None
+        )
         self.fs = FlightStack(self.vehicle_id, cfgs.vehicle, cfgs.gains, self.timed_link, self.commander, ude_enabled)
-        self.params = ParamTable(cfgs.gains, self.vehicle_id)
+        self.params = ParamTable(cfgs.gains, self.vehicle_id, form_l_range_m=cfgs.vehicle.formation_size_bounds_m)
         if params_file is not None:  # QGroundControl .params file, checked as a whole before anything applies
             self.fs.apply_gains(self.params.load(params_file))
         if self.commander is not None:

@@ -13,7 +13,7 @@ from collections.abc import Callable
 import numpy as np
 
 from flightstack.peer import InProcessPeerBus
-from flightstack.trajectory import Trajectory
+from flightstack.trajectory import mission_trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from ground.config import Gains, VehicleParams
 from ground.log_rows import PLANT_ROW, STACK_ROW
@@ -40,8 +40,6 @@ class Simulation:
         ude_enabled: bool = True,
         rate_scale: float = 1.0,
     ) -> None:
-        if scenario.reference.formation_size_m >= 2 * vehicle.upper_cable_m:
-            raise ValueError("formation size must be below twice the upper cable length")
         self.scenario = scenario
         self.vehicle = vehicle
         if rate_scale != 1.0:  # the discretisation check: every rate times rate_scale
@@ -56,9 +54,9 @@ class Simulation:
         plant_hz = scenario.plant_rate_hz * rate_scale
         self.substeps = _ticks_ratio(plant_hz, gains.attitude_hz, "plant rate vs attitude rate")
         self.log_every = _ticks_ratio(gains.attitude_hz, scenario.log_rate_hz, "attitude rate vs log rate")
+        self.trajectory = mission_trajectory(scenario, vehicle)  # refused before anything is built
         self.plant = Plant(vehicle, scenario.pos1_ned_m, scenario.pos2_ned_m, plant_hz)
         self.bus = InProcessPeerBus()
-        self.trajectory = Trajectory(scenario.reference)
         self.stacks = [
             FlightStack(1, vehicle, gains, self.bus.link(1), self.trajectory, ude_enabled),
             FlightStack(2, vehicle, gains, self.bus.link(2), None, ude_enabled),

@@ -32,11 +32,11 @@ from flightstack.attitude_setpoint import (
 )  # fmt: skip
 from flightstack.autopilot_checks import check
 from flightstack.autopilot_response import AutopilotResponse
-from flightstack.frame import FormationFrame, formation_size_range, gate_length_m
+from flightstack.frame import FormationFrame, gate_length_m
 from flightstack.mission_clock import MissionClock
 from flightstack.offboard_supervisor import MISSION_COMPLETE, Inputs, OffboardSupervisor, Phase
 from flightstack.telemetry_monitor import TelemetryMonitor
-from flightstack.trajectory import Trajectory
+from flightstack.trajectory import Trajectory, formation_size_range, mission_trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from ground.config import XI_CHANNELS
 from ground.offboard_config import OffboardConfig
@@ -91,7 +91,7 @@ class VehicleController:
             if gains.channels[name] != designed.channels[name]:
                 log.warning("vehicle %d: UDE %s: T raised to %.0f ms (%g ticks of %g Hz)", vid, name,
                             1e3 * gains.ude_time_constant(name), ocfg.ude_min_ticks, ocfg.setpoint_hz)  # fmt: skip
-        reference = Trajectory(cfgs.scenario.reference)
+        reference = mission_trajectory(cfgs.scenario, cfgs.vehicle)
         self.mission = MissionClock(reference, cfgs.scenario.duration_s) if vid == 1 else None
         meaning = THRUST_PX4 if opts.autopilot == "px4" else ocfg.ardupilot_thrust_meaning
         limits = SetpointLimits.from_config(ocfg, cfgs.vehicle, meaning)

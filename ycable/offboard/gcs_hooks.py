@@ -141,7 +141,7 @@ class GcsHooks:
     ) -> None:
         self.vehicle_id = vehicle_id
         self.settings = settings
-        self.params = ParamTable(fs.gains, vehicle_id)
+        self.params = ParamTable(fs.gains, vehicle_id, form_l_range_m=fs.vehicle.formation_size_bounds_m)
         self._offboard_params()
         if vehicle_id == 1:  # vehicle 1's L_d, read-only: it comes from the mission
             self.params.bind_form_l(lambda: float(fs.formation_size[0]))

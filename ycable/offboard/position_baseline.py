@@ -33,7 +33,7 @@ from pymavlink import mavutil
 
 from flightstack import laws
 from flightstack.offboard_supervisor import MISSION_COMPLETE, Phase
-from flightstack.trajectory import Trajectory
+from flightstack.trajectory import mission_trajectory
 from ground.config_file import ConfigError
 from ground.geodesy import ned_from_geodetic
 from ground.offboard_config import load_offboard
@@ -169,7 +169,7 @@ def origin_offset_ned_m(vs: list[Vehicle]) -> np.ndarray:
 
 
 def _mission(vs: list[Vehicle], cfgs: Any, dialect: ap.Dialect, stats: dict[str, Any]) -> dict[str, float]:
-    traj = Trajectory(cfgs.scenario.reference)
+    traj = mission_trajectory(cfgs.scenario, cfgs.vehicle)
     ref0 = traj.sample(0.0).copy()
     p1 = vs[0].lpos
     shift = np.array([p1.x, p1.y, p1.z]) - ref0[0:3, 0]  # the reference rows: x, y, z, yaw, L
