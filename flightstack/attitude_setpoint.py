@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from flightstack.laws import limit_tilt
 from ground.config import VehicleParams
 from ground.kinematics import quat_from_euler
 from ground.offboard_config import OffboardConfig
@@ -75,25 +76,6 @@ class AttitudeSetpoint:
     tilt_limited: bool = False
     thrust_limited: bool = False
     fallback: bool = False
-
-
-def limit_tilt(phi: float, theta: float, tilt_max: float) -> tuple[float, float, bool]:
-    """(phi, theta) with the thrust axis moved back onto the tilt cone if it lies outside it.
-
-    The ZYX thrust axis in the yaw frame is (cos phi sin theta, -sin phi, cos phi cos theta); its
-    tilt is acos(cos phi cos theta). Outside the cone, the horizontal part keeps its direction.
-    """
-    hx, hy, v = math.cos(phi) * math.sin(theta), -math.sin(phi), math.cos(phi) * math.cos(theta)
-    if v >= math.cos(tilt_max):
-        return phi, theta, False
-    h = math.hypot(hx, hy)
-    if h < 1e-12:  # upside down with no horizontal part: level is the only safe answer
-        return 0.0, 0.0, True
-    s, c = math.sin(tilt_max) / h, math.cos(tilt_max)
-    hx, hy = hx * s, hy * s
-    phi_l = math.asin(max(-1.0, min(1.0, -hy)))
-    theta_l = math.atan2(hx, c)
-    return phi_l, theta_l, True
 
 
 def collective_thrust(force_n: float, mass_kg: float, g: float, lim: SetpointLimits) -> tuple[float, bool]:

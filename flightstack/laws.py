@@ -97,6 +97,30 @@ def ude_estimate(
 
 
 MIN_TILT_THRUST_G = 1e-6  # command_conversion: the tilt is computed with at least this fraction of m g
+# command_conversion's flags: which limit it applied this tick
+CONV_THRUST_LIMITED, CONV_TILT_LIMITED = 1, 2
+HALF_PI = 0.5 * math.pi
+
+
+@njit(cache=True)
+def limit_tilt(phi: float, theta: float, tilt_max: float) -> tuple[float, float, bool]:
+    """(phi, theta) with the thrust axis moved back onto the tilt cone if it lies outside it (PX4 limits
+    the tilt of the thrust vector, not each Euler angle: per axis, 35 deg each is 48 deg combined).
+
+    The ZYX thrust axis in the yaw frame is (cos phi sin theta, -sin phi, cos phi cos theta); its
+    tilt is acos(cos phi cos theta). Outside the cone, the horizontal part keeps its direction.
+    """
+    hx, hy, v = math.cos(phi) * math.sin(theta), -math.sin(phi), math.cos(phi) * math.cos(theta)
+    if v >= math.cos(tilt_max):
+        return phi, theta, False
+    h = math.sqrt(hx * hx + hy * hy)
+    if h < 1e-12:  # upside down with no horizontal part: level is the only safe answer
+        return 0.0, 0.0, True
+    s, c = math.sin(tilt_max) / h, math.cos(tilt_max)
+    hx, hy = hx * s, hy * s
+    phi_l = math.asin(max(-1.0, min(1.0, -hy)))
+    theta_l = math.atan2(hx, c)
+    return phi_l, theta_l, True
 
 
 @njit(cache=True)
@@ -109,26 +133,34 @@ def command_conversion(
     thrust_max: float,
     max_tilt: float,
     out: np.ndarray,
-) -> None:
+) -> int:
     """(55)-(58): out = [F_qz [N], phi_d, theta_d] from the commanded accelerations u_x, u_y, u_z.
 
     Uses the linearised (58) as the paper does, then limits thrust and tilt; a saturated thrust is
-    the value used for the tilt, so the achieved horizontal acceleration is what (25) predicts.
+    the value used for the tilt, so the achieved horizontal acceleration is what (25) predicts. The
+    tilt is limited as a cone (``limit_tilt``), as PX4 and our offboard path do; the linearised angles
+    are first held to +-90 deg, beyond which only their direction means anything. Returns the limits
+    applied (CONV_THRUST_LIMITED | CONV_TILT_LIMITED), for the flight stack's counts.
     """
     phi, theta, psi = euler[0], euler[1], euler[2]
     cf = max(math.cos(phi), 0.2)
     ct = max(math.cos(theta), 0.2)
-    F = mass * (g - u_xi[Z]) / (cf * ct)
-    F = min(max(F, thrust_min), thrust_max)
+    F_demand = mass * (g - u_xi[Z]) / (cf * ct)
+    F = min(max(F_demand, thrust_min), thrust_max)
+    flags = 0 if F == F_demand else CONV_THRUST_LIMITED
     # the tilt's thrust: never 0 (thrust_min may be): at no thrust no tilt accelerates the vehicle, so the
     # tilt keeps the demand's direction and saturates at max_tilt below, finite (not 0 / 0 or inf)
     F_tilt = max(F, MIN_TILT_THRUST_G * mass * g)
     sp, cp = math.sin(psi), math.cos(psi)
     theta_d = -mass * (u_xi[X] * cp + u_xi[Y] * sp) / (F_tilt * cf)
     phi_d = -mass * (u_xi[X] * sp - u_xi[Y] * cp) / F_tilt
+    phi_l, theta_l, limited = limit_tilt(
+        min(max(phi_d, -HALF_PI), HALF_PI), min(max(theta_d, -HALF_PI), HALF_PI), max_tilt
+    )
     out[0] = F
-    out[1] = min(max(phi_d, -max_tilt), max_tilt)
-    out[2] = min(max(theta_d, -max_tilt), max_tilt)
+    out[1] = phi_l
+    out[2] = theta_l
+    return flags | CONV_TILT_LIMITED if limited else flags
 
 
 @njit(cache=True)
@@ -155,6 +187,10 @@ def command_filter_step(
         state[k, 1] = ad[1, 0] * x0 + ad[1, 1] * x1 + bd[1] * target[k]
 
 
+# mix's flags: what it did this tick (MIX_REFUSED: nothing, the wrench was not finite)
+MIX_REFUSED, MIX_COLLECTIVE_REDUCED, MIX_ROLL_PITCH_REDUCED, MIX_YAW_REDUCED = 1, 2, 4, 8
+
+
 @njit(cache=True)
 def mix(
     wrench: np.ndarray,
@@ -162,29 +198,57 @@ def mix(
     rotor_thrust_max: float,
     ideal: bool,
     out: np.ndarray,
-) -> bool:
+) -> int:
     """Normalized motor commands (PX4 quad-X order, w = w_max * command) from [F, tau_x, tau_y, tau_z].
 
-    Saturation gives up yaw torque first (as PX4's mixer does), then clips to [0, 1]. In the ideal
-    model nothing is clipped and negative thrust maps to a negative command. Returns False (and
-    leaves ``out`` untouched) if the wrench is not finite, so a NaN never reaches a motor.
+    Saturation is resolved in the order of PX4's mixer with airmode off
+    (ControlAllocationSequentialDesaturation::mixAirmodeDisabled), never by clipping a rotor alone,
+    which changed the roll and pitch torques silently:
+    1. a rotor above its maximum: the collective F is reduced until it fits (never raised: no airmode);
+    2. a rotor then below 0: the roll and pitch torques are scaled down together (their ratio kept);
+    3. the yaw torque is given up as far as it does not fit in what is left.
+    In the ideal model nothing is limited and negative thrust maps to a negative command.
+
+    Returns the MIX_* flags of what was reduced (0: the wrench flown as asked). A wrench that is not
+    finite returns MIX_REFUSED and leaves ``out`` untouched, so a NaN never reaches a motor.
     """
     for k in range(4):
         if not math.isfinite(wrench[k]):
-            return False
+            return MIX_REFUSED
     t = np.empty(4)
     col = np.empty(4)
     for j in range(4):
         t[j] = alloc_inv[j, 0] * wrench[0] + alloc_inv[j, 1] * wrench[1] + alloc_inv[j, 2] * wrench[2]
         col[j] = alloc_inv[j, 3] * wrench[3]
+    flags = 0
     if not ideal:
-        scale = 1.0
+        f = wrench[0]
+        for j in range(4):  # 1. the collective: the largest F <= the demand at which no rotor exceeds its maximum
+            if t[j] > rotor_thrust_max and alloc_inv[j, 0] > 0.0:
+                f = min(f, wrench[0] - (t[j] - rotor_thrust_max) / alloc_inv[j, 0])
+        if f < wrench[0]:
+            for j in range(4):
+                t[j] -= alloc_inv[j, 0] * (wrench[0] - f)
+            flags |= MIX_COLLECTIVE_REDUCED
+        k_rp = 1.0
+        for j in range(4):  # 2. roll and pitch: the largest share of both that keeps every rotor >= 0
+            c = alloc_inv[j, 0] * f
+            if t[j] < 0.0:
+                k_rp = min(k_rp, c / (c - t[j]) if c > 0.0 else 0.0)  # c + k (t - c) = 0
+        if k_rp < 1.0:
+            for j in range(4):
+                c = alloc_inv[j, 0] * f
+                t[j] = c + k_rp * (t[j] - c)
+            flags |= MIX_ROLL_PITCH_REDUCED
+        scale = 1.0  # 3. yaw: what fits in each rotor's remaining range
         for j in range(4):
             full = t[j] + col[j]
             if full > rotor_thrust_max and col[j] > 0.0:
                 scale = min(scale, max(0.0, (rotor_thrust_max - t[j]) / col[j]))
             elif full < 0.0 and col[j] < 0.0:
                 scale = min(scale, max(0.0, -t[j] / col[j]))
+        if scale < 1.0:
+            flags |= MIX_YAW_REDUCED
         for j in range(4):
             tj = min(max(t[j] + scale * col[j], 0.0), rotor_thrust_max)
             out[j] = math.sqrt(tj / rotor_thrust_max)
@@ -192,7 +256,7 @@ def mix(
         for j in range(4):
             tj = t[j] + col[j]
             out[j] = math.copysign(math.sqrt(abs(tj) / rotor_thrust_max), tj)
-    return True
+    return flags
 
 
 @njit(cache=True)
@@ -224,9 +288,10 @@ def attitude_step(
     u: np.ndarray,
     wrench: np.ndarray,
     motors: np.ndarray,
-) -> bool:
+) -> int:
     """One attitude tick in one call: Remark 3's command filter, (43)/(45), UDE (54) for eta,
-    (40), tau = J u (26) and the mixer. Returns the mixer's verdict (False: non-finite wrench)."""
+    (40), tau = J u (26) and the mixer. Returns the mixer's MIX_* flags (MIX_REFUSED: a non-finite
+    wrench, the motors untouched)."""
     command_filter_step(filt, eta_d, filt_ad, filt_bd, filt_w2, filt_2zw, eta_ref)
     tracking_term(eta_ref[2], eta_ref[0], eta_ref[1], eta, eta_dot, kp, kd, u_t)
     if ude_on:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -35,6 +35,35 @@ class Measurements:
     vel_ned_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
     euler_rad: np.ndarray = field(default_factory=lambda: np.zeros(3))  # phi, theta, psi (ZYX)
     omega_b_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+@dataclass
+class LimitCounts:
+    """How many ticks each limit changed what the law asked for: the thrust and tilt limits of (55)-(58)
+    (position ticks) and the mixer's reductions (attitude ticks). A run that leans on its limits is not
+    the law the paper analyses; these counts say how much (reported in every run's summary)."""
+
+    thrust: int = 0
+    tilt: int = 0
+    collective: int = 0
+    roll_pitch: int = 0
+    yaw: int = 0
+
+    def count_conversion(self, flags: int) -> None:
+        self.thrust += flags & laws.CONV_THRUST_LIMITED != 0
+        self.tilt += flags & laws.CONV_TILT_LIMITED != 0
+
+    def count_mix(self, flags: int) -> None:
+        self.collective += flags & laws.MIX_COLLECTIVE_REDUCED != 0
+        self.roll_pitch += flags & laws.MIX_ROLL_PITCH_REDUCED != 0
+        self.yaw += flags & laws.MIX_YAW_REDUCED != 0
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+    def add(self, other: LimitCounts) -> LimitCounts:
+        """The sum of two vehicles' counts."""
+        return LimitCounts(**{k: v + getattr(other, k) for k, v in asdict(self).items()})
 
 
 class FlightStack:
@@ -82,6 +111,8 @@ class FlightStack:
         self.holding = False
         self.peer_missing = 0
         self.nan_rejects = 0
+        self.limits = LimitCounts()
+        self.conv_flags = 0  # the last position tick's command_conversion flags (laws.CONV_*)
         self.ude_xi_mask = np.ones(4)  # 0 for a channel whose loop the autopilot closes (no UDE there)
         self._ude_masked = False
         self.response: AutopilotResponse | None = None  # the lag-aware UDE's autopilot model (offboard path)
@@ -250,9 +281,10 @@ class FlightStack:
             self._delivered -= self.u_xi
             self._delivered *= self.dt_pos_s
             self.ude_xi_int += self._delivered
-        laws.command_conversion(
+        self.conv_flags = laws.command_conversion(
             self.u_xi, self._euler, self.mass, self.g, self.thrust_min, self.thrust_max, self.max_tilt, self.conv
         )
+        self.limits.count_conversion(self.conv_flags)
         self._publish(k, t_s)
 
     def _leader_terms(self, t_s: float, peer: PeerPacket | None) -> None:
@@ -320,16 +352,18 @@ class FlightStack:
 
     def _attitude_tick(self) -> None:
         """(43)/(45) with Remark 3's filtered derivatives, UDE (40), tau = J u (26), mixer."""
-        ok = laws.attitude_step(
+        flags = laws.attitude_step(
             self.cmd_filter, self.conv[1:], self.filt_ad, self.filt_bd, self.filt_w2, self.filt_2zw,
             self._eta, self._eta_dot, self.kp_eta, self.kd_eta,
             self.ude_enabled, self.ude_eta_rate0, self.ude_eta_int, self.t_eta, self.dt_att_s,
             self.conv[0], self.u_xi[0], self.inertia, self.alloc_inv, self.rotor_thrust_max, self.ideal,
             self.eta_ref, self.u_t_eta, self.f_hat_eta, self.u_eta, self.wrench, self.motors,
         )  # fmt: skip
-        if not ok:
+        if flags & laws.MIX_REFUSED:
             self.nan_rejects += 1
             log.error("vehicle %d: non-finite wrench %s, motor commands held", self.vehicle_id, self.wrench)
+        else:
+            self.limits.count_mix(flags)
 
     def _publish(self, k: int, t_s: float) -> None:
         p = self.packet

@@ -195,7 +195,7 @@ class OnboardController:
 
     def _attitude(self, u_psi: float) -> bool:
         self._eta_d[:] = self.conv[1:]
-        return bool(
+        return not (
             laws.attitude_step(
                 self.cmd_filter, self._eta_d, self.filt_ad, self.filt_bd, self.filt_w2, self.filt_2zw,
                 self.eta, self.eta_dot, self.kp_eta, self.kd_eta,
@@ -203,6 +203,7 @@ class OnboardController:
                 float(self.conv[0]), float(u_psi), self.inertia, self.alloc_inv, self.rotor_thrust_max, self.ideal,
                 self.eta_ref, self.u_t_eta, self.f_hat_eta, self.u_eta, self.wrench, self.motors,
             )
+            & laws.MIX_REFUSED
         )  # fmt: skip
 
     def _track_disturbance(self, thrust_n: float, u_psi: float) -> None:

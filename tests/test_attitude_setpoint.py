@@ -18,8 +18,8 @@ from flightstack.attitude_setpoint import (
     attitude_setpoint,
     climb_rate_thrust,
     collective_thrust,
-    limit_tilt,
 )
+from flightstack.laws import limit_tilt
 from ground.kinematics import euler_from_quat, quat_from_euler
 
 MASS, G = 1.0, 9.8

@@ -14,6 +14,7 @@ from flightstack.trajectory import Trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from ground.config import Gains, load_gains, load_vehicle
 from ground.peer_packet import PeerPacket
+from ground.reference import CH_X, CH_Y, CH_YAW, CH_Z
 from ground.scenario import load_scenario
 from sim_plant.plant import Plant
 
@@ -410,3 +411,24 @@ def test_every_rate_the_config_accepts_constructs_and_takes_live_gains(hz: float
     fs.apply_gains(replace(gains, epsilon=2.0 * gains.epsilon))  # live: same rates, new epsilon
     with pytest.raises(ValueError, match="loop rates cannot change"):
         fs.apply_gains(replace(gains, attitude_hz=2 * hz, position_hz=2 * hz))
+
+
+def test_the_stack_counts_the_ticks_its_limits_shape_the_command() -> None:
+    """Issue 13: no clamp was counted. A vehicle 4 m from its reference asks for more tilt than the limit;
+    the attitude loop then asks for more torque than the rotors give: both are counted, per tick; the
+    nominal scenarios count none (tests/test_scenarios.py)."""
+    bus = InProcessPeerBus()
+    fs = FlightStack(1, VEHICLE, GAINS, bus.link(1), Trajectory(SCENARIO.reference))
+    ref0 = Trajectory(SCENARIO.reference).sample(0.0)
+    meas = Measurements()
+    meas.pos_ned_m[:] = (ref0[CH_X, 0] + 4.0, ref0[CH_Y, 0], ref0[CH_Z, 0])  # 4 m north of the reference
+    meas.euler_rad[2] = ref0[CH_YAW, 0]
+    for k in range(RATIO):
+        meas.t_s = k / GAINS.attitude_hz
+        fs.step(meas)
+    lim = fs.limits.as_dict()
+    assert lim["tilt"] == 1  # one position tick, limited
+    assert lim["roll_pitch"] + lim["collective"] >= 1  # a 35 deg attitude step saturates the rotors at once
+    assert math.acos(math.cos(fs.conv[1]) * math.cos(fs.conv[2])) == pytest.approx(GAINS.max_tilt_rad, abs=1e-9)
+    both = fs.limits.add(fs.limits).as_dict()
+    assert both == {k: 2 * v for k, v in lim.items()}

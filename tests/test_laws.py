@@ -461,10 +461,11 @@ ALLOC_INV = np.linalg.inv(ALLOC)
 T_MAX = ROTOR.max_rotor_thrust_n
 
 
-def _mix(wrench: np.ndarray, ideal: bool = False) -> tuple[bool, np.ndarray]:
+def _mix(wrench: np.ndarray, ideal: bool = False) -> tuple[int, np.ndarray]:
+    """(the mixer's MIX_* flags, the motor commands)."""
     out = np.full(4, -9.0)
-    ok = laws.mix(np.asarray(wrench, dtype=float), ALLOC_INV, T_MAX, ideal, out)
-    return ok, out
+    flags = laws.mix(np.asarray(wrench, dtype=float), ALLOC_INV, T_MAX, ideal, out)
+    return flags, out
 
 
 def _wrench_of(commands: np.ndarray) -> np.ndarray:
@@ -475,8 +476,8 @@ def _wrench_of(commands: np.ndarray) -> np.ndarray:
 def test_mix_round_trip_unsaturated() -> None:
     """wrench -> motors -> allocation_matrix @ thrusts reproduces the wrench when nothing saturates."""
     wrench = np.array([10.3, 0.05, -0.03, 0.01])
-    ok, cmd = _mix(wrench)
-    assert ok
+    flags, cmd = _mix(wrench)
+    assert flags == 0
     np.testing.assert_allclose(_wrench_of(cmd), wrench, rtol=1e-10, atol=1e-12)
 
 
@@ -497,8 +498,8 @@ def test_mix_sacrifices_yaw_first_when_saturated() -> None:
     """A yaw torque that would saturate rotors is reduced; thrust, roll and pitch torques are kept."""
     wrench = np.array([10.0, 0.1, -0.05, 0.3])
     assert np.any((ALLOC_INV @ wrench > T_MAX) | (ALLOC_INV @ wrench < 0)), "the case must saturate"
-    ok, cmd = _mix(wrench)
-    assert ok
+    flags, cmd = _mix(wrench)
+    assert flags == laws.MIX_YAW_REDUCED
     assert np.all((cmd >= 0) & (cmd <= 1))
     got = _wrench_of(cmd)
     np.testing.assert_allclose(got[:3], wrench[:3], rtol=1e-9, atol=1e-12)
@@ -517,8 +518,8 @@ def test_mix_yaw_only_saturation_preserves_thrust_roll_pitch(f: float, tx: float
     base = ALLOC_INV @ np.array([f, tx, ty, 0.0])
     if np.any(base < 0) or np.any(base > T_MAX):
         return
-    ok, cmd = _mix([f, tx, ty, tz])
-    assert ok
+    flags, cmd = _mix([f, tx, ty, tz])
+    assert flags in (0, laws.MIX_YAW_REDUCED)
     got = _wrench_of(cmd)
     np.testing.assert_allclose(got[:3], [f, tx, ty], rtol=1e-9, atol=1e-9)
     assert abs(got[3]) <= abs(tz) + 1e-12
@@ -532,8 +533,8 @@ def test_mix_yaw_only_saturation_preserves_thrust_roll_pitch(f: float, tx: float
 @given(wrench=st.lists(st.floats(-1e6, 1e6), min_size=4, max_size=4))
 def test_mix_commands_always_in_unit_interval(wrench: list[float]) -> None:
     """Non-ideal mixer: any finite wrench gives four finite commands in [0, 1]."""
-    ok, cmd = _mix(wrench)
-    assert ok
+    flags, cmd = _mix(wrench)
+    assert not flags & laws.MIX_REFUSED
     assert np.all(np.isfinite(cmd))
     assert np.all((cmd >= 0.0) & (cmd <= 1.0))
 
@@ -542,8 +543,8 @@ def test_mix_commands_always_in_unit_interval(wrench: list[float]) -> None:
 @given(wrench=st.lists(st.floats(-50.0, 50.0), min_size=4, max_size=4))
 def test_mix_ideal_round_trip_with_signed_thrust(wrench: list[float]) -> None:
     """Ideal mixer: nothing is clipped; the signed command reproduces any wrench, negative thrusts included."""
-    ok, cmd = _mix(wrench, ideal=True)
-    assert ok
+    flags, cmd = _mix(wrench, ideal=True)
+    assert flags == 0
     np.testing.assert_allclose(_wrench_of(cmd), wrench, rtol=1e-9, atol=1e-9)
 
 
@@ -551,11 +552,11 @@ def test_mix_ideal_round_trip_with_signed_thrust(wrench: list[float]) -> None:
 @pytest.mark.parametrize("index", range(4))
 @pytest.mark.parametrize("ideal", [False, True])
 def test_mix_rejects_non_finite_wrench_and_leaves_output(bad: float, index: int, ideal: bool) -> None:
-    """A non-finite wrench component returns False and leaves the motor commands untouched."""
+    """A non-finite wrench component returns MIX_REFUSED and leaves the motor commands untouched."""
     wrench = np.array([10.0, 0.01, 0.01, 0.0])
     wrench[index] = bad
     out = np.array([0.1, 0.2, 0.3, 0.4])
-    assert laws.mix(wrench, ALLOC_INV, T_MAX, ideal, out) is False
+    assert laws.mix(wrench, ALLOC_INV, T_MAX, ideal, out) == laws.MIX_REFUSED
     np.testing.assert_array_equal(out, [0.1, 0.2, 0.3, 0.4])
 
 
@@ -573,3 +574,90 @@ def test_command_conversion_at_zero_thrust_gives_finite_tilt(ux: float, uy: floa
     else:
         assert max(abs(out[1]), abs(out[2])) == pytest.approx(MAX_TILT)
         assert np.sign(out[2]) == -np.sign(ux) or ux == 0.0  # pitch forward (negative) for +x
+
+
+# ----------------------------------------------------------------------------------------------
+# issue 13: the limits act as PX4's do (a tilt cone; the mixer keeps roll and pitch first) and say so
+
+
+def _tilt(phi: float, theta: float) -> float:
+    """The thrust axis's angle from the vertical for ZYX (phi, theta)."""
+    return math.acos(math.cos(phi) * math.cos(theta))
+
+
+@settings(max_examples=200, deadline=None)
+@given(ux=st.floats(-30.0, 30.0), uy=st.floats(-30.0, 30.0), psi=st.floats(-math.pi, math.pi))
+def test_command_conversion_limits_the_tilt_as_a_cone_keeping_its_direction(ux: float, uy: float, psi: float) -> None:
+    """The tilt is at most the limit whatever the direction (per axis it reached 48 deg at a 35 deg limit),
+    and the limited thrust axis keeps the horizontal direction of (58)'s unlimited one."""
+    out = np.zeros(3)
+    flags = laws.command_conversion(np.array([psi, ux, uy, 0.0]), np.array([0.0, 0.0, psi]), MASS, G,
+                                    THRUST_MIN, THRUST_MAX, MAX_TILT, out)  # fmt: skip
+    phi, theta = out[1], out[2]
+    assert _tilt(phi, theta) <= MAX_TILT + 1e-9
+    # (58) at level attitude with F = m g (no vertical demand): the linearised angles, held to +-90 deg
+    phi58 = float(np.clip(MASS * (-ux * math.sin(psi) + uy * math.cos(psi)) / (MASS * G), -math.pi / 2, math.pi / 2))
+    theta58 = float(np.clip(-MASS * (ux * math.cos(psi) + uy * math.sin(psi)) / (MASS * G), -math.pi / 2, math.pi / 2))
+    want = np.array([-math.cos(phi58) * math.sin(theta58), math.sin(phi58)])  # the thrust axis's horizontal part
+    axis = np.array([-math.cos(phi) * math.sin(theta), math.sin(phi)])
+    if np.linalg.norm(want) > 1e-6:
+        assert float(want @ axis) / (np.linalg.norm(want) * np.linalg.norm(axis)) == pytest.approx(1.0, abs=1e-9)
+    limited = _tilt(phi58, theta58) > MAX_TILT
+    assert bool(flags & laws.CONV_TILT_LIMITED) == limited
+    if not limited:
+        assert (phi, theta) == pytest.approx((phi58, theta58), abs=1e-12)
+
+
+def test_a_diagonal_demand_is_held_to_the_tilt_limit_not_to_it_on_each_axis() -> None:
+    out = np.zeros(3)
+    flags = laws.command_conversion(np.array([0.0, 20.0, 20.0, 0.0]), np.zeros(3), MASS, G, THRUST_MIN, THRUST_MAX,
+                                    MAX_TILT, out)  # fmt: skip
+    assert _tilt(out[1], out[2]) == pytest.approx(MAX_TILT, abs=1e-12)  # per axis: acos(cos^2 35 deg) = 48.0 deg
+    assert flags == laws.CONV_TILT_LIMITED
+    assert laws.command_conversion(np.array([0.0, 0.5, 0.0, -30.0]), np.zeros(3), MASS, G, THRUST_MIN, THRUST_MAX,
+                                   MAX_TILT, out) == laws.CONV_THRUST_LIMITED  # fmt: skip
+
+
+def test_mix_lowers_the_collective_before_it_touches_roll_and_pitch() -> None:
+    """A rotor over its maximum: F comes down just enough and the roll and pitch torques are flown exactly
+    (a per-rotor clip flew less roll than asked and did not say so)."""
+    wrench = np.array([0.97 * 4 * T_MAX, 0.2, 0.1, 0.0])
+    assert np.max(ALLOC_INV @ wrench) > T_MAX and np.min(ALLOC_INV @ wrench) > 0, "one side over the top only"
+    flags, cmd = _mix(wrench)
+    got = _wrench_of(cmd)
+    assert flags == laws.MIX_COLLECTIVE_REDUCED
+    np.testing.assert_allclose(got[1:3], wrench[1:3], rtol=1e-9)
+    assert got[0] < wrench[0] and np.max(T_MAX * cmd**2) == pytest.approx(T_MAX, rel=1e-12)
+
+
+def test_mix_scales_roll_and_pitch_together_when_a_rotor_would_go_below_zero() -> None:
+    wrench = np.array([2.0, 0.6, -0.3, 0.0])
+    assert np.min(ALLOC_INV @ wrench) < 0
+    flags, cmd = _mix(wrench)
+    got = _wrench_of(cmd)
+    assert flags == laws.MIX_ROLL_PITCH_REDUCED
+    assert got[0] == pytest.approx(wrench[0], rel=1e-9)  # the collective is kept
+    assert got[1] / got[2] == pytest.approx(wrench[1] / wrench[2], rel=1e-9)  # the torque's direction too
+    assert 0 < got[1] < wrench[1] and np.min(T_MAX * cmd**2) == pytest.approx(0.0, abs=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(f=st.floats(0.0, 4 * 6.125), tx=st.floats(-3.0, 3.0), ty=st.floats(-3.0, 3.0), tz=st.floats(-1.0, 1.0))
+def test_mix_never_turns_the_roll_pitch_torque_and_never_raises_the_collective(
+    f: float, tx: float, ty: float, tz: float
+) -> None:
+    """Whatever saturates: the flown roll/pitch torque is the asked one scaled by [0, 1], F never exceeds the
+    demand, and every reduction is flagged."""
+    flags, cmd = _mix([f, tx, ty, tz])
+    got = _wrench_of(cmd)
+    assert not flags & laws.MIX_REFUSED
+    assert got[0] <= f + 1e-9
+    asked = np.array([tx, ty])
+    if np.linalg.norm(asked) > 1e-6:  # below that the ratio is round-off (1e-17 N m of 1e-9 N m)
+        k = float(got[1:3] @ asked) / float(asked @ asked)
+        assert -1e-9 <= k <= 1 + 1e-9
+        np.testing.assert_allclose(got[1:3], k * asked, atol=1e-7)
+        if k < 1 - 1e-7:
+            assert flags & laws.MIX_ROLL_PITCH_REDUCED
+    if got[0] < f - 1e-7:
+        assert flags & laws.MIX_COLLECTIVE_REDUCED

@@ -14,6 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from flightstack import laws
 from flightstack.attitude_setpoint import (
     THRUST_CLIMB_RATE,
     THRUST_PX4,
@@ -366,7 +367,8 @@ def test_property_covers_the_fallback_and_the_limits() -> None:
     pipe2.good(np.zeros(3), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     pipe2.tick()
     pipe2.run(("good", (0.0, 0.0, 0.0), (4.0, -4.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, 0.0)))
-    assert pipe2.sp.tilt_limited  # 4 m/s against a hold: the cone limit is active
+    # 4 m/s against a hold: the law's tilt cone is active (command_conversion's, before the setpoint's own)
+    assert pipe2.fs.conv_flags & laws.CONV_TILT_LIMITED
     assert ATTITUDE in pipe2.tel.requested_hz and POSITION in pipe2.tel.requested_hz
 
 

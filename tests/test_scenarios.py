@@ -111,6 +111,8 @@ def test_every_scenario_stays_bounded_finite_and_taut(scenario: str) -> None:
     res = run(scenario)
     s = res.summary
     assert s["all_finite"] and s["nan_rejects"] == 0 and s["peer_packets_missing"] == 0
+    assert set(s["limit_ticks"]) == {"thrust", "tilt", "collective", "roll_pitch", "yaw"}
+    assert not any(s["limit_ticks"].values()), s["limit_ticks"]  # the paper's scenarios fly inside every limit
     assert s["slack_events"] == 0 and s["tension_min_n"] > 0.4
     for i in (1, 2):
         assert np.max(np.abs(res.col(f"q{i}_roll_rad"))) < 0.3

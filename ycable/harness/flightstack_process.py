@@ -255,6 +255,7 @@ class FlightStackProcess:
             "overruns": self.overruns,
             "peer_packets_missing": self.fs.peer_missing,
             "nan_rejects": self.fs.nan_rejects,
+            "limit_ticks": self.fs.limits.as_dict(),
             "hil_bad_data": self.stream.bad_data,
             "hil_unexpected": self.unexpected,
             "zenoh": self.link.stats(),

@@ -118,5 +118,6 @@ class Simulation:
             nan_rejects=sum(fs.nan_rejects for fs in self.stacks),
             wall_s=wall,
             extra={"plant_fault": fault},
+            limit_ticks=self.stacks[0].limits.add(self.stacks[1].limits).as_dict(),
         )
         return build_result(plant_rows[:row], [r[:row] for r in stack_rows], info)

@@ -137,6 +137,7 @@ def run_info(
         slack_time_s=float(pstats["slack_time_s"]),
         peer_packets_missing=sum(int(v["peer_packets_missing"]) for v in vstats),
         nan_rejects=sum(int(v["nan_rejects"]) for v in vstats),
+        limit_ticks={k: sum(int(v["limit_ticks"][k]) for v in vstats) for k in vstats[0]["limit_ticks"]},
         wall_s=wall_s,
         extra={"payload_released_s": pstats["payload_released_s"], **extra},  # plant time, or None
     )  # fmt: skip

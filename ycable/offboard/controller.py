@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from flightstack import laws
 from flightstack.attitude_setpoint import (
     THRUST_CLIMB_RATE,
     THRUST_PX4,
@@ -335,18 +336,20 @@ class VehicleController:
 
     def _send_setpoint(self, neutral: bool) -> None:
         fs, veh = self.fs, self.vehicle
+        law_flags = 0  # what the law's own limits (command_conversion) did to this setpoint
         if neutral or not self.have_meas:  # proof of life only: level at the current yaw, hover / hold altitude
             yaw = float(self.meas.euler_rad[2]) if self.have_meas else 0.0
             force, phi, theta, climb = veh.mass_kg * veh.gravity_m_s2, 0.0, 0.0, 0.0
         else:
+            law_flags = fs.conv_flags
             yaw = float(fs.xi_d[0])
             force, phi, theta = float(fs.conv[0]), float(fs.conv[1]), float(fs.conv[2])
             climb = -(float(fs.xi_d_dot[3]) + self.kz * (float(fs.xi_d[3]) - float(fs.xi[3])))
         sp = attitude_setpoint(force, phi, theta, yaw, climb, veh.mass_kg, veh.gravity_m_s2, self.settings.limits,
                                self.sp)  # fmt: skip
         self.counts["fallback_setpoints"] += sp.fallback
-        self.counts["tilt_limited"] += sp.tilt_limited
-        self.counts["thrust_limited"] += sp.thrust_limited
+        self.counts["tilt_limited"] += sp.tilt_limited or bool(law_flags & laws.CONV_TILT_LIMITED)
+        self.counts["thrust_limited"] += sp.thrust_limited or bool(law_flags & laws.CONV_THRUST_LIMITED)
         self.counts["setpoints" if self.link.send_setpoint(sp) else "refused_setpoints"] += 1
 
     # --- safety inputs and events -------------------------------------------------------------------
@@ -408,6 +411,7 @@ class VehicleController:
             "mission_started": bool(self.mission and self.mission.started),
             "peer_packets_missing": self.fs.peer_missing,
             "nan_rejects": self.fs.nan_rejects,
+            "limit_ticks": self.fs.limits.as_dict(),
             "telemetry": self.tel.counts,
             "zenoh": self.zenoh.stats(),
             "acks": link.acks,

@@ -221,7 +221,8 @@ def _save(out: Path, v: Vehicle, stats: dict[str, Any]) -> None:
     mine = {"handed_back_because": stats["handed_back_because"], "setpoints": stats["setpoints"][v.index],
             "fallback_setpoints": 0, "tilt_limited": 0, "thrust_limited": 0, "telemetry": {},
             "max_tick_late_wall_s": None, "controller": "px4-position",
-            "peer_packets_missing": 0, "nan_rejects": 0}  # no peer link, no law: nothing to miss or reject  # fmt: skip
+            "peer_packets_missing": 0, "nan_rejects": 0,
+            "limit_ticks": {}}  # no peer link, no law: nothing to miss, reject or limit  # fmt: skip
     stats_path(out, v.index + 1).write_text(json.dumps(mine, indent=2))
 
 

@@ -44,6 +44,7 @@ class RunInfo:
     nan_rejects: int
     wall_s: float
     extra: dict[str, object] = field(default_factory=dict)
+    limit_ticks: dict[str, int] = field(default_factory=dict)  # flightstack.vehicle.LimitCounts, both vehicles
 
 
 def build_result(plant_rows: np.ndarray, stack_rows: list[np.ndarray], info: RunInfo) -> RunResult:
@@ -111,6 +112,7 @@ def summarize(res: RunResult, info: RunInfo) -> dict[str, object]:
         "slack_time_s": float(info.slack_time_s),
         "peer_packets_missing": int(info.peer_packets_missing),
         "nan_rejects": int(info.nan_rejects),
+        "limit_ticks": dict(info.limit_ticks),
         "all_finite": finite,
         "absent_columns": absent,
         "sim_time_s": float(t[-1]),
