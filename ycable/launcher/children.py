@@ -7,14 +7,21 @@ folder, in a session of its own, so a stop reaches it and its children and nothi
 
 from __future__ import annotations
 
+import logging
 import os
+import random
 import signal
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
+
+log = logging.getLogger("ycable.launcher")
+T = TypeVar("T")
 
 STOP_GRACE_S = 3.0  # SIGTERM -> SIGKILL
 FAIL_GRACE_S = 0.5  # after one process fails, the others get this long to notice and log it
@@ -25,18 +32,73 @@ class SitlError(RuntimeError):
     """A SITL process failed; the message names it and quotes its last stderr lines."""
 
 
-def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
-    """n distinct TCP ports that are free right now (held open together while choosing)."""
-    socks = []
+EPHEMERAL_RANGE_FILE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+PORT_FLOOR = 20000  # free_ports picks from [PORT_FLOOR, the ephemeral range's start): no well-known, no defaults
+PORT_IN_USE = "Address already in use"  # what Python (errno 98) and Zenoh (os error 98) both print
+PORT_ATTEMPTS = 3
+
+
+def ephemeral_range() -> tuple[int, int]:
+    """The kernel's range for sockets bound to port 0 (Linux's default where the file cannot be read)."""
     try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            s.bind((host, 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
+        lo, hi = (int(v) for v in EPHEMERAL_RANGE_FILE.read_text().split())
+        return lo, hi
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
+def free_ports(n: int, host: str = "127.0.0.1", candidates: Iterable[int] | None = None) -> list[int]:
+    """n distinct ports free right now for both TCP and UDP (the runs use both kinds), each held bound
+    while the others are chosen.
+
+    They are drawn at random below the kernel's ephemeral range, so no socket anyone binds to port 0
+    (every client connection, every test's own server) can take one between this check and our child's
+    bind; two launchers choosing at once can still meet, which ``retry_on_port_clash`` absorbs.
+    ``candidates`` (tests) replaces the random draw.
+    """
+    if candidates is None:
+        lo = ephemeral_range()[0]
+        pool = list(range(PORT_FLOOR, lo)) if lo - PORT_FLOOR >= 4 * n else list(range(1024, 65536))
+        random.SystemRandom().shuffle(pool)
+        candidates = pool
+    held: list[socket.socket] = []
+    ports: list[int] = []
+    try:
+        for port in candidates:
+            if len(ports) == n:
+                break
+            pair = []
+            try:
+                for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
+                    sock = socket.socket(socket.AF_INET, kind)
+                    pair.append(sock)
+                    sock.bind((host, port))
+            except OSError:
+                for sock in pair:
+                    sock.close()
+                continue
+            held += pair
+            ports.append(port)
     finally:
-        for s in socks:
-            s.close()
+        for sock in held:
+            sock.close()
+    if len(ports) < n:
+        raise SitlError(f"only {len(ports)} of {n} ports free for both TCP and UDP on {host}")
+    return ports
+
+
+def retry_on_port_clash(run: Callable[[], T], attempts: int = PORT_ATTEMPTS) -> T:
+    """``run()`` again (it must choose its ports afresh) when a child failed because a port it was given
+    had been taken meanwhile (the message quotes the child's stderr); any other failure goes up at once."""
+    for attempt in range(1, attempts + 1):
+        try:
+            return run()
+        except SitlError as exc:
+            if PORT_IN_USE not in str(exc) or attempt == attempts:
+                raise
+            log.warning("a port of the run was taken before its process bound it; new ports (attempt %d of %d)",
+                        attempt + 1, attempts)  # fmt: skip
+    raise AssertionError("unreachable")
 
 
 def port_free(port: int, kind: int = socket.SOCK_STREAM, host: str = "127.0.0.1") -> bool:

@@ -20,7 +20,17 @@ import numpy as np
 
 from ground.runconfig import RunConfigs, load_run_configs
 from ground.sitl_config import SitlConfig
-from ycable.launcher.children import FAIL_GRACE_S, Child, SitlError, free_ports, pin, spawn, stop_all, ycable_argv
+from ycable.launcher.children import (
+    FAIL_GRACE_S,
+    Child,
+    SitlError,
+    free_ports,
+    pin,
+    retry_on_port_clash,
+    spawn,
+    stop_all,
+    ycable_argv,
+)
 from ycable.outputs.result import RunInfo, RunResult, build_result
 
 
@@ -63,40 +73,45 @@ def run_sitl(
     of configs/sitl.toml (PX4's 4560 + instance, 14550, 14540 + instance, ...).
     """
     cfgs = load_run_configs(scenario, config_dir, duration_s, epsilon)
-    sitl = cfgs.sitl
-    if free:
-        sitl = sitl.with_all_ports(free_ports(len(sitl.all_ports()), sitl.hil_host))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    ports = ",".join(str(p) for p in sitl.all_ports())
-    common = [scenario, "--out", str(out_dir), "--ports", ports]
-    if duration_s is not None:
-        common += ["--duration", repr(duration_s)]
-    if config_dir is not None:
-        common += ["--config-dir", str(config_dir)]
-    plant_argv = ycable_argv("plant", *common)
-    stack_args: list[str] = []
-    if realtime:
-        plant_argv += ["--realtime", "--speed", repr(speed)]
-        stack_args.append("--realtime")  # vehicle 1 takes offboard setpoints only on wall-clock time
-    if epsilon is not None:
-        stack_args += ["--epsilon", repr(epsilon)]
-    if not ude:
-        stack_args.append("--no-ude")
-    run = SitlRun(out_dir, sitl)
-    try:
-        run.children.append(spawn("plant", plant_argv, out_dir))
-        for i in (0, 1):
-            argv = ycable_argv("flightstack", "--instance", str(i), *common, *stack_args)
-            run.children.append(spawn(f"flightstack{i}", argv, out_dir))
-        pin(run.children)
-        if on_started is not None:
-            on_started(run)
-        _watch(run)
-    except BaseException:
+
+    def once() -> RunResult:
+        """One launch (on fresh ports when ``free``)."""
+        sitl = (
+            cfgs.sitl.with_all_ports(free_ports(len(cfgs.sitl.all_ports()), cfgs.sitl.hil_host)) if free else cfgs.sitl
+        )
+        out_dir.mkdir(parents=True, exist_ok=True)
+        ports = ",".join(str(p) for p in sitl.all_ports())
+        common = [scenario, "--out", str(out_dir), "--ports", ports]
+        if duration_s is not None:
+            common += ["--duration", repr(duration_s)]
+        if config_dir is not None:
+            common += ["--config-dir", str(config_dir)]
+        plant_argv = ycable_argv("plant", *common)
+        stack_args: list[str] = []
+        if realtime:
+            plant_argv += ["--realtime", "--speed", repr(speed)]
+            stack_args.append("--realtime")  # vehicle 1 takes offboard setpoints only on wall-clock time
+        if epsilon is not None:
+            stack_args += ["--epsilon", repr(epsilon)]
+        if not ude:
+            stack_args.append("--no-ude")
+        run = SitlRun(out_dir, sitl)
+        try:
+            run.children.append(spawn("plant", plant_argv, out_dir))
+            for i in (0, 1):
+                argv = ycable_argv("flightstack", "--instance", str(i), *common, *stack_args)
+                run.children.append(spawn(f"flightstack{i}", argv, out_dir))
+            pin(run.children)
+            if on_started is not None:
+                on_started(run)
+            _watch(run)
+        except BaseException:
+            stop_all(run.children)
+            raise
         stop_all(run.children)
-        raise
-    stop_all(run.children)
-    return _collect(run, cfgs, ude)
+        return _collect(run, cfgs, ude)
+
+    return retry_on_port_clash(once) if free else once()
 
 
 def _watch(run: SitlRun) -> None:

@@ -25,6 +25,7 @@ from ycable.launcher.children import (
     free_ports,
     interrupt,
     offboard_argv,
+    retry_on_port_clash,
     spawn,
     stop_all,
     ycable_argv,
@@ -51,35 +52,40 @@ def run_sitl_offboard(
 ) -> RunResult:
     """Run one scenario through the offboard path and return its RunResult (mission time)."""
     cfgs = load_run_configs(scenario, config_dir, duration_s)
-    sitl = cfgs.sitl
-    if free:
-        sitl = sitl.with_all_ports(free_ports(len(sitl.all_ports()), sitl.hil_host))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    ports = ",".join(str(p) for p in sitl.all_ports())
-    mission_s = cfgs.scenario.duration_s
-    common = ["--out", str(out_dir), "--ports", ports, "--speed", repr(speed), "--autopilot", autopilot]
-    if config_dir is not None:
-        common += ["--config-dir", str(config_dir)]
-    plant_argv = [*ycable_argv("plant", scenario, "--vehicle-mode", *common),
-                  "--duration", repr(mission_s + START_MARGIN_S + PLANT_MARGIN_S),
-                  "--com-of-loss-t", repr(com_of_loss_t_s)]  # fmt: skip
-    run = SitlRun(out_dir, sitl)
-    wall0 = time.perf_counter()
-    try:
-        run.children.append(spawn("plant", plant_argv, out_dir))
-        for i in (0, 1):
-            argv = offboard_argv(i, ["--vehicle", f"udpin:{sitl.hil_host}:{sitl.api_remote_ports[i]}", "--arm",
-                                     "--gcs", f"udpout:{sitl.hil_host}:{sitl.gcs_port}", "--scenario", scenario,
-                                     *common], duration_s)  # fmt: skip
-            run.children.append(spawn(f"offboard{i + 1}", argv, out_dir))
-        if on_started is not None:
-            on_started(run)
-        _watch(run, (mission_s + START_MARGIN_S) / speed + STOP_GRACE_S)
-    except BaseException:
+
+    def once() -> RunResult:
+        """One launch (on fresh ports when ``free``)."""
+        sitl = (
+            cfgs.sitl.with_all_ports(free_ports(len(cfgs.sitl.all_ports()), cfgs.sitl.hil_host)) if free else cfgs.sitl
+        )
+        out_dir.mkdir(parents=True, exist_ok=True)
+        ports = ",".join(str(p) for p in sitl.all_ports())
+        mission_s = cfgs.scenario.duration_s
+        common = ["--out", str(out_dir), "--ports", ports, "--speed", repr(speed), "--autopilot", autopilot]
+        if config_dir is not None:
+            common += ["--config-dir", str(config_dir)]
+        plant_argv = [*ycable_argv("plant", scenario, "--vehicle-mode", *common),
+                      "--duration", repr(mission_s + START_MARGIN_S + PLANT_MARGIN_S),
+                      "--com-of-loss-t", repr(com_of_loss_t_s)]  # fmt: skip
+        run = SitlRun(out_dir, sitl)
+        wall0 = time.perf_counter()
+        try:
+            run.children.append(spawn("plant", plant_argv, out_dir))
+            for i in (0, 1):
+                argv = offboard_argv(i, ["--vehicle", f"udpin:{sitl.hil_host}:{sitl.api_remote_ports[i]}", "--arm",
+                                         "--gcs", f"udpout:{sitl.hil_host}:{sitl.gcs_port}", "--scenario", scenario,
+                                         *common], duration_s)  # fmt: skip
+                run.children.append(spawn(f"offboard{i + 1}", argv, out_dir))
+            if on_started is not None:
+                on_started(run)
+            _watch(run, (mission_s + START_MARGIN_S) / speed + STOP_GRACE_S)
+        except BaseException:
+            stop_all(run.children)
+            raise
         stop_all(run.children)
-        raise
-    stop_all(run.children)
-    return offboard_result(out_dir, cfgs, time.perf_counter() - wall0)
+        return offboard_result(out_dir, cfgs, time.perf_counter() - wall0)
+
+    return retry_on_port_clash(once) if free else once()
 
 
 def _watch(run: SitlRun, mission_wall_s: float) -> None:
