@@ -6,6 +6,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from ground.config_file import CONFIG_DIR, ConfigError, Table, read_toml
+from ground.signing_key import KeyFileError, load_key
 
 ZENOH_MODES = ("peer", "client")
 # The telemetry streams a flight stack's ground-station and API links offer (MAVLink message names;
@@ -40,6 +41,7 @@ class SitlConfig:
     gcs_streams_hz: tuple[tuple[str, float], ...] = ()
     api_streams_hz: tuple[tuple[str, float], ...] = ()
     release_hook_vehicle: int = 1  # vehicle mode: whose gripper output opens the Y cable's hook
+    signing_key_file: str = ""  # MAVLink signing on every link of the run ("" = off); checked on load
 
     def with_ports(self, hil: tuple[int, int], zenoh: tuple[int, int]) -> SitlConfig:
         return replace(self, hil_ports=hil, zenoh_ports=zenoh)
@@ -69,6 +71,22 @@ def _ident(t: Table, name: str, value: float) -> int:
     return int(value)
 
 
+def signing_key_path(t: Table, name: str, path: Path) -> str:
+    """A signing key file named in a config (relative to the config's folder), checked now: it exists, is
+    private and holds a passphrase; '' when the key is absent or empty (signing off)."""
+    raw = t.string(name, "")
+    if not raw:
+        return ""
+    key_path = Path(raw).expanduser()
+    if not key_path.is_absolute():
+        key_path = path.parent / key_path
+    try:
+        load_key(key_path)
+    except KeyFileError as exc:
+        raise t.error(name, str(exc)) from None
+    return str(key_path)
+
+
 def load_sitl(path: str | Path | None = None) -> SitlConfig:
     path = Path(path) if path else CONFIG_DIR / "sitl.toml"
     root = Table(read_toml(path), path)
@@ -76,6 +94,8 @@ def load_sitl(path: str | Path | None = None) -> SitlConfig:
     zen = root.table("zenoh")
     mav = root.table("mavlink")
     vm = root.table("vehicle_mode")
+    sign = root.table("signing", required=False)
+    key_file = signing_key_path(sign, "key_file", path)
     hook = vm.number("release_hook_vehicle")
     if hook not in (1, 2):
         raise vm.error("release_hook_vehicle", f"must be 1 or 2 (whose gripper opens the hook), got {hook:g}")
@@ -113,8 +133,9 @@ def load_sitl(path: str | Path | None = None) -> SitlConfig:
         gcs_streams_hz=streams["gcs_streams"],
         api_streams_hz=streams["api_streams"],
         release_hook_vehicle=int(hook),
+        signing_key_file=key_file,
     )
-    for t in (root, hil, zen, mav, vm):
+    for t in (root, hil, zen, mav, vm, sign):
         t.done()
     for table, rates in (("gcs_streams", cfg.gcs_streams_hz), ("api_streams", cfg.api_streams_hz)):
         for name, _ in rates:

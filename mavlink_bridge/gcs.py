@@ -83,6 +83,7 @@ from mavlink_bridge.server.commands import as_int
 from mavlink_bridge.server.component import UINT16_MAX, UINT32_MAX, Address, ServerComponent, ServerOwner
 from mavlink_bridge.server.endpoint import GroundStations
 from mavlink_bridge.server.param_server import ParamServer
+from mavlink_bridge.signing import LinkSigning
 from mavlink_bridge.tlog import TlogWriter
 
 log = logging.getLogger(__name__)
@@ -215,7 +216,9 @@ class GcsLink(ServerOwner):
         armed: bool = True,
         tlog: TlogWriter | None = None,
         tlog_epoch_us: int = 0,
+        signing: LinkSigning | None = None,
     ) -> None:
+        """``signing``: sign what is sent and refuse what arrives unsigned (:mod:`mavlink_bridge.signing`)."""
         self.source = source
         self.params = params
         self.gcs_addr = gcs_addr
@@ -228,7 +231,7 @@ class GcsLink(ServerOwner):
         self.server = ServerComponent(
             sysid, compid, bind, self._peers, autopilot=mavlink.MAV_AUTOPILOT_GENERIC, capabilities=CAPABILITIES,
             streams_hz=DEFAULT_STREAM_RATES_HZ, rates_hz=rates_hz, flight_sw_version=flight_sw_version(),
-            extra_stats=GCS_STATS, tlog=tlog, tlog_epoch_us=tlog_epoch_us, name="GCS link",
+            extra_stats=GCS_STATS, tlog=tlog, tlog_epoch_us=tlog_epoch_us, name="GCS link", signing=signing,
         )  # fmt: skip
         self.server.armed = armed
         self._param_server = ParamServer(self.server, params, source)

@@ -82,6 +82,7 @@ from mavlink_bridge.modes import (
 )
 from mavlink_bridge.server.component import UINT16_MAX, Address, ServerComponent, ServerOwner
 from mavlink_bridge.server.endpoint import LastSender
+from mavlink_bridge.signing import LinkSigning
 from sim_plant.onboard_controller import OnboardController
 from sim_plant.plant import Plant
 from sim_plant.sim_estimate import ESTIMATOR_HEALTHY_FLAGS, EstimateModel
@@ -163,7 +164,9 @@ class Px4Vehicle(ServerOwner):
         com_of_loss_t_s: float = COM_OF_LOSS_T_DEFAULT_S,
         release_hook: Callable[[], None] | None = None,
         estimate: SimEstimateConfig | None = None,
+        signing: LinkSigning | None = None,
     ) -> None:
+        """``signing``: MAVLink signing on the vehicle's link (real PX4 v1.16 has none; ArduPilot has)."""
         if index not in (0, 1):
             raise ValueError(f"index must be 0 or 1, got {index}")
         if not (math.isfinite(com_of_loss_t_s) and com_of_loss_t_s > 0):
@@ -179,7 +182,7 @@ class Px4Vehicle(ServerOwner):
         self.server = ServerComponent(
             sysid, COMPID, bind, LastSender(remote), autopilot=self.AUTOPILOT, capabilities=CAPABILITIES,
             streams_hz=streams, extra_stats=VEHICLE_STATS, interval_refused=mavlink.MAV_RESULT_FAILED,
-            name=f"vehicle {sysid}",
+            name=f"vehicle {sysid}", signing=signing,
         )  # fmt: skip
         self.stats = self.server.stats
         self.ctl = OnboardController(plant, index, vehicle_params, gains, autopilot=self.ATTITUDE_CONTROL)

@@ -28,6 +28,7 @@ from ground.config import Gains, VehicleParams
 from ground.scenario import Scenario
 from ground.sim_estimate_config import SimEstimateConfig
 from ground.sitl_config import SitlConfig
+from mavlink_bridge.signing import link_signing
 from sim_plant.arducopter_vehicle import ArduCopterVehicle
 from sim_plant.plant import Plant, PlantFault
 from sim_plant.px4_vehicle import Px4Vehicle
@@ -82,6 +83,7 @@ class VehicleModeServer:
                 where: dict[str, object] = {"bind": (host, sitl.api_local_ports[i]),
                                             "remote": (host, sitl.api_remote_ports[i])}  # fmt: skip
                 where["estimate"] = estimate  # the vehicle's own EKF frame and errors (sim_plant.sim_estimate)
+                where["signing"] = link_signing(sitl.signing_key_file, 0)
                 if i == sitl.release_hook_vehicle - 1:
                     where["release_hook"] = lambda i=i: self._release(i)
                 if ardupilot is None:

@@ -37,6 +37,7 @@ from mavlink_bridge.protocol_version import MSG_PROTOCOL_VERSION, protocol_versi
 from mavlink_bridge.server.commands import COMMAND_STATS, CommandServer, as_int
 from mavlink_bridge.server.endpoint import LINK_STATS, Address, Peers, UdpEndpoint
 from mavlink_bridge.server.streams import StreamScheduler
+from mavlink_bridge.signing import LinkSigning
 from mavlink_bridge.tlog import TlogWriter
 
 log = logging.getLogger("mavlink_bridge")
@@ -77,6 +78,7 @@ class ServerComponent:
         tlog: TlogWriter | None = None,
         tlog_epoch_us: int = 0,
         name: str = "MAVLink link",
+        signing: LinkSigning | None = None,
     ) -> None:
         """``streams_hz``: the streams (message name -> default rate) besides HEARTBEAT; ``rates_hz``
         overrides defaults; ``interval_refused``: the result of a SET_MESSAGE_INTERVAL it cannot do."""
@@ -116,7 +118,7 @@ class ServerComponent:
                          lambda p, a: self.reply_message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, a))  # fmt: skip
         self._statustext_id = 0
         self.endpoint = UdpEndpoint(sysid, compid, bind, peers, self.stats, tlog=tlog, tlog_epoch_us=tlog_epoch_us,
-                                    name=name)  # fmt: skip
+                                    name=name, signing=signing)  # fmt: skip
 
     # --- the tick -------------------------------------------------------------------------------
     @property

@@ -13,6 +13,11 @@ Each destination has its own MAVLink sequence counter (sequences are per link). 
 out can be recorded in a .tlog, stamped ``tlog_epoch_us`` + the link's clock. Nothing here blocks,
 and nothing that arrives can raise: garbage, truncated datagrams, unknown ids and socket errors are
 counted in the shared ``stats`` dict and logged.
+
+With ``signing`` (:mod:`mavlink_bridge.signing`) every message sent is signed, and a message that
+arrives unsigned, badly signed, replayed or too old is refused before anything sees it: no handler,
+no tlog record, and its sender is not taken as a ground station (no telemetry goes to it); each
+refusal is counted (``signing_<reason>``) and the first of each reason from each address logged.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from mavlink_bridge import signing as sig
 from mavlink_bridge.datagrams import DatagramParser, receive_datagrams
 from mavlink_bridge.tlog import TlogWriter
 
@@ -35,8 +41,9 @@ US_PER_S = 1e6
 # counters of every endpoint, in the stats dict its component shares with its users
 LINK_STATS = (
     "rx_datagrams", "rx_messages", "bad_data", "garbage_datagrams", "truncated_datagrams", "unknown_messages",
-    "parse_errors", "rx_errors", "tx_messages", "tx_errors", "handler_errors",
+    "parse_errors", "rx_errors", "tx_messages", "tx_errors", "handler_errors", *sig.STATS,
 )  # fmt: skip
+MAX_REFUSAL_LOGS = 64  # distinct (address, reason) pairs logged per link: a flood does not flood the log
 
 
 @dataclass
@@ -135,6 +142,7 @@ class UdpEndpoint:
         tlog: TlogWriter | None = None,
         tlog_epoch_us: int = 0,
         name: str = "MAVLink link",
+        signing: sig.LinkSigning | None = None,
     ) -> None:
         self.sysid = sysid
         self.compid = compid
@@ -147,6 +155,9 @@ class UdpEndpoint:
         self._packers: dict[Address, mavlink.MAVLink] = {}
         self._last_logged: object = None
         self._rx = DatagramParser(sysid, compid, stats, "truncated_datagrams")
+        self.signing = signing
+        self._verifier = signing.verifier() if signing is not None else None
+        self._refusals_logged: set[tuple[Address, str]] = set()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.bind(bind)
@@ -169,11 +180,26 @@ class UdpEndpoint:
                 self.stats["garbage_datagrams"] += 1
                 log.debug("%s: %d garbage bytes from %s:%d", self.name, len(data), *addr)
             for m in msgs:
-                if self.tlog is not None:
+                if self._verifier is not None and not self._verified(m, addr):
+                    continue
+                if self.tlog is not None and m.get_msgId() != mavlink.MAVLINK_MSG_ID_SETUP_SIGNING:  # it holds a key
                     self.tlog.write(self._stamp_us(), m.get_msgbuf())
                 for gone in self.peers.heard(addr, m, self.now_s):
                     self.forget(gone)
                 yield m, addr
+
+    def _verified(self, m: mavlink.MAVLink_message, addr: Address) -> bool:
+        assert self._verifier is not None
+        reason = self._verifier.check(m.get_msgbuf(), m.get_msgId(), m.get_srcSystem(), m.get_srcComponent())
+        if not reason:
+            self.stats["signing_accepted"] += 1
+            return True
+        self.stats[f"signing_{reason}"] += 1
+        if (addr, reason) not in self._refusals_logged and len(self._refusals_logged) < MAX_REFUSAL_LOGS:
+            self._refusals_logged.add((addr, reason))
+            log.warning("%s: refused %s from %s:%d (system %d): %s; further ones from there are only counted",
+                        self.name, m.get_type(), *addr, m.get_srcSystem(), reason.replace("_", " "))  # fmt: skip
+        return False
 
     def expire(self) -> None:
         for addr in self.peers.expire(self.now_s):
@@ -189,6 +215,10 @@ class UdpEndpoint:
         packer = self._packers.get(addr)
         if packer is None:
             packer = self._packers[addr] = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
+            if self.signing is not None:
+                self.signing.sign_outgoing(packer)
+        if self.signing is not None:
+            sig.advance(packer)
         try:
             buf = msg.pack(packer)
         except Exception:

@@ -29,10 +29,12 @@ from mavlink_bridge import hil
 from mavlink_bridge.gcs import TRUTH_KEYS, GcsLink
 from mavlink_bridge.hil import MavlinkStream
 from mavlink_bridge.params import ParamTable
+from mavlink_bridge.signing import link_signing
 from mavlink_bridge.tlog import TlogWriter
 from zenoh_link.peer_link import ZenohPeerLink, zenoh_config
 
 log = logging.getLogger("flightstack")
+LINK_ID_GCS, LINK_ID_API = 0, 1  # the link id in the signatures each link sends (MAVLink signing)
 TLOG_EPOCH_US = 1_767_225_600_000_000  # 2026-01-01T00:00:00Z: tlog stamps = epoch + simulated time
 HEARTBEAT_PERIOD_US = 1_000_000
 
@@ -101,12 +103,13 @@ class FlightStackProcess:
         self.gcs = GcsLink(view, self.params, sysid, s.component_id, gcs_addr=(s.hil_host, s.gcs_port),
                            bind=(s.hil_host, 0), in_air=lambda: True, rates_hz=dict(s.gcs_streams_hz),
                            tlog=TlogWriter(out_dir / f"vehicle{vid}_gcs.tlog"), tlog_epoch_us=TLOG_EPOCH_US,
-                           **hooks)  # fmt: skip
+                           signing=link_signing(s.signing_key_file, LINK_ID_GCS), **hooks)  # fmt: skip
         api_remote = (s.hil_host, s.api_remote_ports[instance])
         self.api = GcsLink(view, self.params, sysid, s.component_id, gcs_addr=api_remote,
                            bind=(s.hil_host, s.api_local_ports[instance]), in_air=lambda: True,
                            rates_hz=dict(s.api_streams_hz), tlog=TlogWriter(out_dir / f"vehicle{vid}_api.tlog"),
-                           tlog_epoch_us=TLOG_EPOCH_US, **hooks)  # fmt: skip
+                           tlog_epoch_us=TLOG_EPOCH_US, signing=link_signing(s.signing_key_file, LINK_ID_API),
+                           **hooks)  # fmt: skip
         if self.commander is not None:
             self.api.add_handler("SET_POSITION_TARGET_LOCAL_NED", self._setpoint)
         self.armed = True  # the scenarios start in hover, armed
