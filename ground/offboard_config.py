@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ground.config import XI_CHANNELS, Gains, VehicleParams
 from ground.config_file import CONFIG_DIR, ConfigError, Table, read_toml
+from ground.signing_key import signing_key_path
 
 AUTOPILOTS = ("px4", "ardupilot")
 THRUST_MEANINGS = ("climb_rate", "thrust")
@@ -75,6 +76,8 @@ class OffboardConfig:
     ardupilot_guid_timeout_max_s: float = 3.0
     hover_thrust_tolerance: float = 0.08
     frame: FrameConfig = FrameConfig()
+    gcs_key_file: str = ""  # MAVLink signing of the ground-station link ("" = off)
+    autopilot_key_file: str = ""  # ... and of the autopilot link, where the autopilot signs (ArduPilot)
     source: str = field(default="", compare=False)  # the file it was loaded from ("" when built in code)
 
     def position_gains(self, gains: Gains) -> Gains:
@@ -109,6 +112,7 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
     mode, lim, thr, ap = root.table("mode"), root.table("limits"), root.table("thrust"), root.table("ardupilot")
     chk = root.table("autopilot_checks")
     frame_t = root.table("frame")
+    sign = root.table("signing", required=False)
     frame = _frame(frame_t)
     actions = chk.numbers("px4_loss_actions")
     if any(a != int(a) or not 0 <= a <= 255 for a in actions):
@@ -168,9 +172,11 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
         ardupilot_guid_timeout_max_s=chk.number("ardupilot_guid_timeout_max_s", gt=0, le=60),
         hover_thrust_tolerance=chk.number("hover_thrust_tolerance", gt=0, lt=1),
         frame=frame,
+        gcs_key_file=signing_key_path(sign, "gcs_key_file", path),
+        autopilot_key_file=signing_key_path(sign, "autopilot_key_file", path),
         source=str(path),
     )
-    for t in (root, link, loop, tel, peer, gcs, mode, lim, thr, ap, chk, frame_t):
+    for t in (root, link, loop, tel, peer, gcs, mode, lim, thr, ap, chk, frame_t, sign):
         t.done()
     if cfg.takeoff_height_m - cfg.takeoff_tolerance_m < cfg.min_engage_height_m:
         raise ConfigError(path, "mode.takeoff_height_m", "minus takeoff_tolerance_m must reach min_engage_height_m")

@@ -14,6 +14,8 @@ import secrets
 import stat
 from pathlib import Path
 
+from ground.config_file import Table
+
 KEY_LEN = 32
 
 
@@ -52,3 +54,19 @@ def load_key(path: str | Path) -> bytes:
     if not passphrase or "\n" in passphrase:
         raise KeyFileError(f"{path}: a signing key file holds one line, the passphrase")
     return key_from_passphrase(passphrase)
+
+
+def signing_key_path(t: Table, name: str, path: Path) -> str:
+    """A signing key file named in a config (relative to the config's folder), checked now: it exists, is
+    private and holds a passphrase; '' when the key is absent or empty (signing off)."""
+    raw = t.string(name, "")
+    if not raw:
+        return ""
+    key_path = Path(raw).expanduser()
+    if not key_path.is_absolute():
+        key_path = path.parent / key_path
+    try:
+        load_key(key_path)
+    except KeyFileError as exc:
+        raise t.error(name, str(exc)) from None
+    return str(key_path)

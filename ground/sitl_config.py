@@ -6,7 +6,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from ground.config_file import CONFIG_DIR, ConfigError, Table, read_toml
-from ground.signing_key import KeyFileError, load_key
+from ground.signing_key import signing_key_path
 
 ZENOH_MODES = ("peer", "client")
 # The telemetry streams a flight stack's ground-station and API links offer (MAVLink message names;
@@ -69,22 +69,6 @@ def _ident(t: Table, name: str, value: float) -> int:
     if value != int(value) or not 1 <= value <= 255:
         raise t.error(name, f"MAVLink ids are integers in 1..255, got {value:g}")
     return int(value)
-
-
-def signing_key_path(t: Table, name: str, path: Path) -> str:
-    """A signing key file named in a config (relative to the config's folder), checked now: it exists, is
-    private and holds a passphrase; '' when the key is absent or empty (signing off)."""
-    raw = t.string(name, "")
-    if not raw:
-        return ""
-    key_path = Path(raw).expanduser()
-    if not key_path.is_absolute():
-        key_path = path.parent / key_path
-    try:
-        load_key(key_path)
-    except KeyFileError as exc:
-        raise t.error(name, str(exc)) from None
-    return str(key_path)
 
 
 def load_sitl(path: str | Path | None = None) -> SitlConfig:

@@ -166,7 +166,8 @@ class Px4Vehicle(ServerOwner):
         estimate: SimEstimateConfig | None = None,
         signing: LinkSigning | None = None,
     ) -> None:
-        """``signing``: MAVLink signing on the vehicle's link (real PX4 v1.16 has none; ArduPilot has)."""
+        """``signing``: MAVLink signing on the vehicle's link, for the ArduPilot stand-in only (real PX4 v1.16's
+        MAVLink module has none, so the PX4 stand-in is built without it)."""
         if index not in (0, 1):
             raise ValueError(f"index must be 0 or 1, got {index}")
         if not (math.isfinite(com_of_loss_t_s) and com_of_loss_t_s > 0):

@@ -83,13 +83,13 @@ class VehicleModeServer:
                 where: dict[str, object] = {"bind": (host, sitl.api_local_ports[i]),
                                             "remote": (host, sitl.api_remote_ports[i])}  # fmt: skip
                 where["estimate"] = estimate  # the vehicle's own EKF frame and errors (sim_plant.sim_estimate)
-                where["signing"] = link_signing(sitl.signing_key_file, 0)
                 if i == sitl.release_hook_vehicle - 1:
                     where["release_hook"] = lambda i=i: self._release(i)
                 if ardupilot is None:
                     v: Px4Vehicle = Px4Vehicle(self.plant, i, sitl.system_ids[i], vehicle, gains, **where,
                                                com_of_loss_t_s=com_of_loss_t_s)  # fmt: skip
                 else:
+                    where["signing"] = link_signing(sitl.signing_key_file, 0)  # ArduPilot signs; PX4 v1.16 cannot
                     v = ArduCopterVehicle(self.plant, i, sitl.system_ids[i], vehicle, gains, **where,
                                           guid_options=ardupilot.guid_options, climb_up_m_s=ardupilot.climb_up_m_s,
                                           climb_down_m_s=ardupilot.climb_down_m_s)  # fmt: skip

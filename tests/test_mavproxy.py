@@ -54,8 +54,9 @@ MAVPROXY_CMDS = "; ".join(
 pytestmark = pytest.mark.processes  # SITL and MAVProxy as real processes
 
 
-def start_mavproxy(port: int, work: Path) -> subprocess.Popen[bytes]:
-    """MAVProxy on udpin:127.0.0.1:port in its own session; stdout and stderr go to work/mavproxy.out."""
+def start_mavproxy(port: int, work: Path, first_cmds: str = "") -> subprocess.Popen[bytes]:
+    """MAVProxy on udpin:127.0.0.1:port in its own session; stdout and stderr go to work/mavproxy.out.
+    ``first_cmds`` run before the usual set-up (e.g. the signing module and its key)."""
     assert MAVPROXY.is_file(), f"{MAVPROXY} missing: MAVProxy is installed by `make` (see the Makefile)"
     argv = [
         sys.executable,
@@ -64,7 +65,7 @@ def start_mavproxy(port: int, work: Path) -> subprocess.Popen[bytes]:
         "--non-interactive",
         f"--state-basedir={work / 'state'}",
         "--default-modules=",
-        f"--cmd={MAVPROXY_CMDS}",
+        f"--cmd={first_cmds}{MAVPROXY_CMDS}",
     ]
     # HOME: no ~/.mavinit.scr or ~/.mavproxy of the user's; unbuffered: the test reads its output while it runs
     env = {**os.environ, "HOME": str(work), "PYTHONUNBUFFERED": "1"}

@@ -30,6 +30,7 @@ from flightstack.offboard_supervisor import CMD_ARM, CMD_HOLD, CMD_OFFBOARD, CMD
 from flightstack.telemetry_monitor import TelemetryMonitor
 from ground.offboard_config import OffboardConfig
 from mavlink_bridge import autopilot as ap
+from mavlink_bridge import signing as sig
 from mavlink_bridge.tlog import TlogWriter
 
 log = logging.getLogger("offboard")
@@ -41,7 +42,8 @@ ORIGIN_RECHECK_S = 5.0  # [frame] source = "gps": GPS_GLOBAL_ORIGIN is asked for
 FRAME_MESSAGES = ("GPS_GLOBAL_ORIGIN", "ESTIMATOR_STATUS", "GPS_RAW_INT")
 GCS_SYSID = 255  # until the autopilot is found: then we share its system id, as a companion computer does
 LINK_COUNTS = ("commands", "acks_accepted", "acks_refused", "rx_messages", "rx_bad", "heartbeats",
-               "interval_requests")  # fmt: skip
+               "interval_requests", *sig.STATS)  # fmt: skip
+LINK_ID_AUTOPILOT = 1  # the link id in our signatures on the autopilot link (MAVLink signing)
 
 Event = Callable[[str, str], None]  # (level "info" | "warning" | "error", text)
 
@@ -96,6 +98,14 @@ class AutopilotLink:
         self._interval_checked_s = -math.inf
         self._hb_next_s = 0.0
         self._now_s = 0.0
+        # signing (ArduPilot with a stored key): our packer signs; what arrives is checked by our Verifier,
+        # not pymavlink's (mavlink_bridge.signing), so the connection's own parser holds no key
+        signing = sig.link_signing(ocfg.autopilot_key_file, LINK_ID_AUTOPILOT)
+        self._verifier = signing.verifier() if signing is not None else None
+        self._signer: Any = None
+        if signing is not None:
+            self._signer = M.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=ocfg.component_id)
+            signing.sign_outgoing(self._signer)
         os.environ["MAVLINK20"] = "1"  # ODOMETRY needs MAVLink 2; mavutil picks the dialect version from this
         mavutil.set_dialect("ardupilotmega")  # common plus ArduPilot's messages
         self.conn: Any = mavutil.mavlink_connection(url, source_system=GCS_SYSID, source_component=ocfg.component_id)
@@ -132,6 +142,8 @@ class AutopilotLink:
             if kind == "BAD_DATA":
                 self.counts["rx_bad"] += 1
                 continue
+            if self._verifier is not None and not self._verified(m):
+                continue
             self.counts["rx_messages"] += 1
             self.tlog.write(self._stamp_us(), m.get_msgbuf())
             try:
@@ -139,6 +151,15 @@ class AutopilotLink:
             except Exception:
                 self.counts["rx_bad"] += 1
                 log.exception("vehicle %d: cannot handle %s", self.vehicle_id, kind)
+
+    def _verified(self, m: Any) -> bool:
+        assert self._verifier is not None
+        reason = self._verifier.check(m.get_msgbuf(), m.get_msgId(), m.get_srcSystem(), m.get_srcComponent())
+        self.counts[f"signing_{reason}" if reason else "signing_accepted"] += 1
+        if reason and self.counts[f"signing_{reason}"] == 1:
+            log.warning("vehicle %d: refused %s from system %d on the autopilot link: %s (further ones only counted)",
+                        self.vehicle_id, m.get_type(), m.get_srcSystem(), reason.replace("_", " "))  # fmt: skip
+        return not reason
 
     def _handle(self, kind: str, m: Any, now_s: float) -> None:
         src = (m.get_srcSystem(), m.get_srcComponent())
@@ -209,6 +230,8 @@ class AutopilotLink:
                 return
             self.target = src
             self.conn.mav.srcSystem = src[0]  # a companion computer shares its vehicle's system id
+            if self._signer is not None:
+                self._signer.srcSystem = src[0]
             self.conn.target_system, self.conn.target_component = src
             log.info("vehicle %d: %s autopilot %d/%d (%s)", self.vehicle_id, self.dialect.name, src[0], src[1],
                      self.dialect.mode_name(int(m.custom_mode)))  # fmt: skip
@@ -242,9 +265,12 @@ class AutopilotLink:
 
     # --- out ----------------------------------------------------------------------------------------
     def send(self, msg: Any) -> None:
+        packer = self.conn.mav if self._signer is None else self._signer
         try:
-            buf = msg.pack(self.conn.mav)
-            self.conn.mav.seq = (self.conn.mav.seq + 1) % 256
+            if self._signer is not None:
+                sig.advance(packer)
+            buf = msg.pack(packer)
+            packer.seq = (packer.seq + 1) % 256
             self.conn.write(buf)
             self.tlog.write(self._stamp_us(), buf)
         except OSError as exc:

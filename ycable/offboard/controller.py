@@ -78,6 +78,10 @@ class VehicleController:
     def __init__(self, opts: VehicleOptions, cfgs: RunConfigs, ocfg: OffboardConfig, out_dir: Path) -> None:
         if opts.autopilot not in ap.AUTOPILOT_IDS:
             raise ValueError(f"--autopilot must be one of {', '.join(ap.AUTOPILOT_IDS)}, got {opts.autopilot!r}")
+        if opts.autopilot == "px4" and ocfg.autopilot_key_file:
+            raise ValueError(f"{ocfg.source or 'offboard.toml'}: signing.autopilot_key_file: PX4 v1.16's MAVLink "
+                             "module has no message signing; leave it empty for PX4 (gcs_key_file still signs "
+                             "this controller's ground-station link)")  # fmt: skip
         self.opts = opts
         self.vehicle_id = vid = opts.instance + 1
         self.dialect = ap.Dialect(opts.autopilot, ocfg.ardupilot_hold_mode)

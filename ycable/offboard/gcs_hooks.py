@@ -32,6 +32,7 @@ from flightstack.vehicle import FlightStack, Measurements
 from ground.offboard_config import OffboardConfig
 from mavlink_bridge.gcs import GcsLink
 from mavlink_bridge.params import ParamSpec, ParamTable
+from mavlink_bridge.signing import link_signing
 from mavlink_bridge.tlog import TlogWriter
 
 log = logging.getLogger("offboard")
@@ -150,7 +151,8 @@ class GcsHooks:
         self.link = GcsLink(OffboardTelemetry(fs, sent), self.params, sysid, settings.ocfg.component_id,
                             gcs_addr=(host, port), bind=("0.0.0.0", 0), on_command=self._on_command,
                             on_release=release, in_air=lambda: True, armed=False, rates_hz=rates_hz,
-                            tlog=TlogWriter(tlog_path), tlog_epoch_us=EPOCH_US)  # fmt: skip
+                            tlog=TlogWriter(tlog_path), tlog_epoch_us=EPOCH_US,
+                            signing=link_signing(settings.ocfg.gcs_key_file, 0))  # fmt: skip
 
     def service(self, now_s: float, armed: bool, meas: Measurements | None) -> None:
         link = self.link
