@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import signal
 import subprocess
 import sys
@@ -12,6 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ground.config_file import CONFIG_DIR
+from ground.signing_key import write_key_file
 from ycable.launcher.children import free_ports
 
 REPO = Path(__file__).resolve().parents[1]
@@ -82,3 +85,14 @@ def serve_fakes(server: Any, fakes: list[Any], lockstep_error: type[BaseExceptio
         for t in threads:
             t.join(2.0)
     return stats, err
+
+
+def signed_config_dir(tmp: Path) -> tuple[Path, str]:
+    """configs/ copied with a fresh key in sitl.toml's [signing]; (the folder, the passphrase)."""
+    cfg = tmp / "configs"
+    shutil.copytree(CONFIG_DIR, cfg)
+    write_key_file(cfg / "formation.key")
+    text = (cfg / "sitl.toml").read_text()
+    assert 'key_file = ""' in text
+    (cfg / "sitl.toml").write_text(text.replace('key_file = ""', 'key_file = "formation.key"', 1))
+    return cfg, (cfg / "formation.key").read_text().strip()

@@ -29,8 +29,11 @@ from ycable.offboard.autopilot_link import AutopilotLink
 
 pytestmark = [
     pytest.mark.processes,
-    pytest.mark.skipif(apx.ardupilot_dir() is None, reason=f"real ArduCopter SITL not available: set "
-                       f"{apx.ARDUPILOT_DIR_ENV} to an ArduPilot checkout with build/sitl/bin/arducopter"),  # fmt: skip
+    pytest.mark.skipif(
+        apx.ardupilot_dir() is None,
+        reason=f"real ArduCopter SITL not available: set "
+        f"{apx.ARDUPILOT_DIR_ENV} to an ArduPilot checkout with build/sitl/bin/arducopter",
+    ),  # fmt: skip
 ]
 INSTANCE = 14  # SERIAL0 TCP 5900, SERIAL1 5902: away from the other ArduPilot tests' instances
 SYSID = 1

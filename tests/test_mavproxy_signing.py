@@ -7,30 +7,18 @@ not encrypt) but none of its requests is answered, and each is counted as refuse
 from __future__ import annotations
 
 import json
-import shutil
 import threading
 import time
 from pathlib import Path
 
 import pytest
+from processes import signed_config_dir
 from test_mavproxy import DURATION_S, PARM_FILES, SPEED, heartbeats, saved_parm_files, start_mavproxy, stop
 
-from ground.config_file import CONFIG_DIR
-from ground.signing_key import key_from_passphrase, write_key_file
+from ground.signing_key import key_from_passphrase
 from ycable.launcher.sitl import SitlRun, run_sitl
 
 pytestmark = pytest.mark.processes
-
-
-def signed_config_dir(tmp: Path) -> tuple[Path, str]:
-    """configs/ copied with a fresh key in sitl.toml's [signing]; (the folder, the passphrase)."""
-    cfg = tmp / "configs"
-    shutil.copytree(CONFIG_DIR, cfg)
-    write_key_file(cfg / "formation.key")
-    text = (cfg / "sitl.toml").read_text()
-    assert 'key_file = ""' in text
-    (cfg / "sitl.toml").write_text(text.replace('key_file = ""', 'key_file = "formation.key"', 1))
-    return cfg, (cfg / "formation.key").read_text().strip()
 
 
 def test_mavproxy_with_the_key_loads_both_lists_and_one_without_it_is_refused(tmp_path: Path) -> None:

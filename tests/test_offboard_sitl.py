@@ -22,6 +22,7 @@ import pytest
 from pymavlink import mavutil
 
 from ground.offboard_config import load_offboard
+from ground.signing_key import write_key_file
 
 pytestmark = pytest.mark.processes  # ycable sitl --offboard: real processes
 
@@ -131,10 +132,17 @@ AP_DURATION_S = 25.0  # the hover, the climb and the start of the cruise
 @pytest.fixture(scope="module")
 def ardupilot_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """ArduCopter-like vehicles on an exact estimate: ArduPilot's EKF error on mocap is not measured (the
-    PX4 one of sim_estimate.toml would be a guess), so this flies the control path alone."""
+    PX4 one of sim_estimate.toml would be a guess), so this flies the control path alone. With MAVLink
+    signing on (issue 13): the vehicles sign (ArduPilot does) and the controllers sign their autopilot
+    links with the same key ([signing] of sitl.toml and offboard.toml)."""
     base = tmp_path_factory.mktemp("offboard_ap")
     out, cfg = base / "run", base / "configs"
     shutil.copytree(REPO / "configs", cfg)
+    write_key_file(cfg / "formation.key")
+    for name, key in (("sitl.toml", "key_file"), ("offboard.toml", "autopilot_key_file")):
+        text = (cfg / name).read_text()
+        assert f'{key} = ""' in text
+        (cfg / name).write_text(text.replace(f'{key} = ""', f'{key} = "formation.key"', 1))
     est = (cfg / "sim_estimate.toml").read_text()
     est, n = re.subn(r"(?m)^(estimator_sigma_[hv]_m) = [0-9.]+", r"\1 = 0.0", est)
     assert n == 2
@@ -161,6 +169,13 @@ def test_ardupilot_climb_rate_path_flies_the_climb_within_the_formation_error(ar
     plant = json.loads((ardupilot_dir / "plant_stats.json").read_text())
     assert [v["mode"] for v in plant["vehicles"]] == ["BRAKE", "BRAKE"]  # the hold without a pilot (issue 15)
     assert all(v["rejected_setpoints"] == 0 for v in plant["vehicles"])
+    # signed both ways, nothing refused
+    assert all(v["signing_accepted"] > 1000 for v in plant["vehicles"])
+    for i in (1, 2):
+        ctl = json.loads((ardupilot_dir / f"offboard{i}_stats.json").read_text())
+        assert ctl["signing_accepted"] > 1000
+        assert not any(v for k, v in ctl.items() if k.startswith("signing_") and k != "signing_accepted")
+    assert not any(v[k] for v in plant["vehicles"] for k in v if k.startswith("signing_") and k != "signing_accepted")
 
 
 def test_ardupilot_dialect_on_the_wire(ardupilot_dir: Path) -> None:

@@ -84,6 +84,7 @@ def test_each_attack_is_refused_counted_and_changes_nothing(signed: Rig) -> None
     for key, frames in attacks.items():
         assert s[key] - before[key] == len(frames), key
     assert _eps(signed) == 1.0 and signed.link.armed == before["armed"] and not signed.link.released
+    attacker.poll()
     assert not attacker.got  # nothing answered, no telemetry to the attacker: it never became a ground station
     assert s["known_gcs"] == before["known_gcs"]
     real.clear()  # and the real station is still heard after the forged timestamp
@@ -106,6 +107,8 @@ def test_a_frame_from_another_link_is_refused_with_per_link_keys_and_not_for_us_
             before = rig.link.stats()[counter]
             attacker.raw(frame)
             rig.run(0.1)
+            rig.run(0.3)  # telemetry streams at 10-20 Hz: an attacker taken for a ground station would get some
+            attacker.poll()
             assert rig.link.stats()[counter] - before == 1 and not rig.link.released and not attacker.got
         finally:
             rig.close()

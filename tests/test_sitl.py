@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from processes import signed_config_dir
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -106,6 +107,21 @@ def test_two_sitl_runs_are_identical(sitl_dir: str) -> None:
     """Lockstep: a second run gives the identical time series, bit for bit."""
     again = run_sitl("scenario4", Path(sitl_dir) / "again", duration_s=DURATION_S)
     np.testing.assert_array_equal(again.data, clean_sitl(sitl_dir).data)
+
+
+def test_a_signed_sitl_flies_the_same_run_bit_for_bit(sitl_dir: str, tmp_path: Path) -> None:
+    """Issue 13: MAVLink signing on every ground-station and API link ([signing] key_file) is off the
+    lockstep's path: the time series equals the unsigned run's, bit for bit, and every link signed."""
+    cfg, _ = signed_config_dir(tmp_path)
+    signed = run_sitl("scenario4", tmp_path / "signed", duration_s=DURATION_S, config_dir=cfg)
+    np.testing.assert_array_equal(signed.data, clean_sitl(sitl_dir).data)
+    for vid in (1, 2):
+        stats = json.loads((tmp_path / "signed" / f"vehicle{vid}_stats.json").read_text())
+        assert stats["gcs"]["tx_messages"] > 0 and stats["api"]["tx_messages"] > 0
+    log = mavutil.mavlink_connection(str(tmp_path / "signed" / "vehicle1_gcs.tlog"))
+    frames = [m for m in iter(lambda: log.recv_match(), None) if m.get_type() != "BAD_DATA"]
+    log.close()
+    assert frames and all(m.get_msgbuf()[2] & 0x01 for m in frames)  # every frame sent went out signed
 
 
 def test_killing_vehicle_2_is_detected_within_100_ms_and_shuts_down_cleanly(tmp_path: Path) -> None:

@@ -184,9 +184,18 @@ class UdpEndpoint:
                     continue
                 if self.tlog is not None and m.get_msgId() != mavlink.MAVLINK_MSG_ID_SETUP_SIGNING:  # it holds a key
                     self.tlog.write(self._stamp_us(), m.get_msgbuf())
-                for gone in self.peers.heard(addr, m, self.now_s):
-                    self.forget(gone)
+                if self._addressed_to_us(m):  # a message for another system does not make its sender ours
+                    for gone in self.peers.heard(addr, m, self.now_s):
+                        self.forget(gone)
                 yield m, addr
+
+    def _addressed_to_us(self, m: mavlink.MAVLink_message) -> bool:
+        """No target, broadcast (0), or this system: whether the sender counts as talking to this link.
+
+        A frame for another vehicle (say, captured on that vehicle's link and replayed here: with one
+        formation key it verifies) must not redirect this link's telemetry to its sender."""
+        target = getattr(m, "target_system", 0)
+        return target in (0, self.sysid)
 
     def _verified(self, m: mavlink.MAVLink_message, addr: Address) -> bool:
         assert self._verifier is not None
