@@ -42,6 +42,7 @@ class SitlConfig:
     api_streams_hz: tuple[tuple[str, float], ...] = ()
     release_hook_vehicle: int = 1  # vehicle mode: whose gripper output opens the Y cable's hook
     signing_key_file: str = ""  # MAVLink signing on every link of the run ("" = off); checked on load
+    zenoh_tls_dir: str = ""  # the formation's certificates (`ycable certs`): mutual TLS + access control
 
     def with_ports(self, hil: tuple[int, int], zenoh: tuple[int, int]) -> SitlConfig:
         return replace(self, hil_ports=hil, zenoh_ports=zenoh)
@@ -69,6 +70,19 @@ def _ident(t: Table, name: str, value: float) -> int:
     if value != int(value) or not 1 <= value <= 255:
         raise t.error(name, f"MAVLink ids are integers in 1..255, got {value:g}")
     return int(value)
+
+
+def _tls_dir(t: Table, path: Path) -> str:
+    """[zenoh] tls_dir, relative to the config's folder; '' (plain TCP) when empty. The files each vehicle
+    needs are checked when its link opens (zenoh_link.security), where the error names them."""
+    raw = t.string("tls_dir", "")
+    if not raw:
+        return ""
+    folder = Path(raw).expanduser()
+    folder = folder if folder.is_absolute() else path.parent / folder
+    if not (folder / "ca.pem").is_file():
+        raise t.error("tls_dir", f"{folder} holds no ca.pem (make the certificates with `ycable certs {folder}`)")
+    return str(folder)
 
 
 def load_sitl(path: str | Path | None = None) -> SitlConfig:
@@ -105,6 +119,7 @@ def load_sitl(path: str | Path | None = None) -> SitlConfig:
         zenoh_host=zen.string("host"),
         zenoh_ports=(zen_base, zen_base + 1),
         router_endpoints=tuple(routers),
+        zenoh_tls_dir=_tls_dir(zen, path),
         receive_timeout_s=zen.number("receive_timeout_s", gt=0),
         peer_wait_s=zen.number("peer_wait_s", gt=0),
         system_ids=(_ident(mav, "system_ids", ids[0]), _ident(mav, "system_ids", ids[1])),

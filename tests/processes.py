@@ -16,6 +16,7 @@ from typing import Any
 from ground.config_file import CONFIG_DIR
 from ground.signing_key import write_key_file
 from ycable.launcher.children import free_ports
+from zenoh_link.certs import make_formation_certs
 
 REPO = Path(__file__).resolve().parents[1]
 N_PORTS = 9  # sitl.toml's ports of one run (SitlConfig.all_ports)
@@ -87,12 +88,17 @@ def serve_fakes(server: Any, fakes: list[Any], lockstep_error: type[BaseExceptio
     return stats, err
 
 
-def signed_config_dir(tmp: Path) -> tuple[Path, str]:
-    """configs/ copied with a fresh key in sitl.toml's [signing]; (the folder, the passphrase)."""
+def signed_config_dir(tmp: Path, tls: bool = False) -> tuple[Path, str]:
+    """configs/ copied with a fresh key in sitl.toml's [signing] and, with ``tls``, fresh certificates in its
+    [zenoh] tls_dir (issue 13's security on); (the folder, the passphrase)."""
     cfg = tmp / "configs"
     shutil.copytree(CONFIG_DIR, cfg)
     write_key_file(cfg / "formation.key")
     text = (cfg / "sitl.toml").read_text()
-    assert 'key_file = ""' in text
-    (cfg / "sitl.toml").write_text(text.replace('key_file = ""', 'key_file = "formation.key"', 1))
+    assert 'key_file = ""' in text and 'tls_dir = ""' in text
+    text = text.replace('key_file = ""', 'key_file = "formation.key"', 1)
+    if tls:
+        make_formation_certs(cfg / "zenoh_certs")
+        text = text.replace('tls_dir = ""', 'tls_dir = "zenoh_certs"', 1)
+    (cfg / "sitl.toml").write_text(text)
     return cfg, (cfg / "formation.key").read_text().strip()

@@ -109,10 +109,11 @@ def test_two_sitl_runs_are_identical(sitl_dir: str) -> None:
     np.testing.assert_array_equal(again.data, clean_sitl(sitl_dir).data)
 
 
-def test_a_signed_sitl_flies_the_same_run_bit_for_bit(sitl_dir: str, tmp_path: Path) -> None:
-    """Issue 13: MAVLink signing on every ground-station and API link ([signing] key_file) is off the
-    lockstep's path: the time series equals the unsigned run's, bit for bit, and every link signed."""
-    cfg, _ = signed_config_dir(tmp_path)
+def test_a_secured_sitl_flies_the_same_run_bit_for_bit(sitl_dir: str, tmp_path: Path) -> None:
+    """Issue 13: MAVLink signing on every ground-station and API link ([signing] key_file) and the Zenoh link
+    over mutual TLS with access control ([zenoh] tls_dir): the time series equals the unsecured run's, bit
+    for bit; every frame the links sent was signed, and the stacks spoke over TLS."""
+    cfg, _ = signed_config_dir(tmp_path, tls=True)
     signed = run_sitl("scenario4", tmp_path / "signed", duration_s=DURATION_S, config_dir=cfg)
     np.testing.assert_array_equal(signed.data, clean_sitl(sitl_dir).data)
     for vid in (1, 2):
@@ -122,6 +123,8 @@ def test_a_signed_sitl_flies_the_same_run_bit_for_bit(sitl_dir: str, tmp_path: P
     frames = [m for m in iter(lambda: log.recv_match(), None) if m.get_type() != "BAD_DATA"]
     log.close()
     assert frames and all(m.get_msgbuf()[2] & 0x01 for m in frames)  # every frame sent went out signed
+    for i in (0, 1):
+        assert "mutual TLS, access control" in (tmp_path / "signed" / f"flightstack{i}.stderr.log").read_text()
 
 
 def test_killing_vehicle_2_is_detected_within_100_ms_and_shuts_down_cleanly(tmp_path: Path) -> None:

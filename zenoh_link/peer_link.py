@@ -41,13 +41,16 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from ground.peer_packet import PeerPacket
 from ground.runconfig import RunConfigs
+from zenoh_link.certs import member_name
 from zenoh_link.codec import REASONS, PacketError, decode, encode
+from zenoh_link.security import session_settings
 
 log = logging.getLogger(__name__)
 
@@ -128,18 +131,23 @@ class ZenohConfig:
         return c
 
 
-def _endpoint(host: str, port: int) -> str:
-    return f"tcp/[{host}]:{port}" if ":" in host else f"tcp/{host}:{port}"
+def _endpoint(host: str, port: int, scheme: str = "tcp") -> str:
+    return f"{scheme}/[{host}]:{port}" if ":" in host else f"{scheme}/{host}:{port}"
 
 
 def peer_endpoints(
-    base_port: int, host: str = "127.0.0.1", formation: str = "ycable", **kwargs: Any
+    base_port: int, host: str = "127.0.0.1", formation: str = "ycable", tls_dir: Path | None = None, **kwargs: Any
 ) -> tuple[ZenohConfig, ZenohConfig]:
-    """Peer-mode configs of vehicles 1 and 2: 1 listens on base_port, 2 on base_port+1 and connects to 1."""
-    ep1, ep2 = _endpoint(host, base_port), _endpoint(host, base_port + 1)
+    """Peer-mode configs of vehicles 1 and 2: 1 listens on base_port, 2 on base_port+1 and connects to 1.
+
+    ``tls_dir``: the formation's certificates (``ycable certs``): mutual TLS and access control
+    (:mod:`zenoh_link.security`); None: plain TCP."""
+    scheme = "tcp" if tls_dir is None else "tls"
+    ep1, ep2 = _endpoint(host, base_port, scheme), _endpoint(host, base_port + 1, scheme)
+    extra = [{} if tls_dir is None else session_settings(tls_dir, member_name(v), formation, True) for v in (1, 2)]
     return (
-        ZenohConfig(formation=formation, mode="peer", listen=[ep1], connect=[], **kwargs),
-        ZenohConfig(formation=formation, mode="peer", listen=[ep2], connect=[ep1], **kwargs),
+        ZenohConfig(formation=formation, mode="peer", listen=[ep1], connect=[], extra=extra[0], **kwargs),
+        ZenohConfig(formation=formation, mode="peer", listen=[ep2], connect=[ep1], extra=extra[1], **kwargs),
     )
 
 
@@ -178,6 +186,10 @@ class ZenohPeerLink:
         self._closed = False
         self._last_sent: bytes | None = None  # re-put when the peer (re)appears: it missed it
 
+        secured = "transport/link/tls" in config.extra
+        log.info("vehicle %d: zenoh %s, listen %s, connect %s%s", vehicle_id, config.mode, config.listen,
+                 config.connect, (" (mutual TLS, access control)" if "access_control" in config.extra else
+                                  " (mutual TLS)") if secured else "")  # fmt: skip
         self._session = zenoh.open(config.to_zenoh())
         try:
             cc = zenoh.CongestionControl.BLOCK if config.block_when_congested else zenoh.CongestionControl.DROP
@@ -376,9 +388,16 @@ def zenoh_config(cfgs: RunConfigs, vehicle_id: int, lockstep: bool) -> ZenohConf
     drops the sample.
     """
     s = cfgs.sitl
-    common = {"formation": s.formation, "receive_timeout_s": s.receive_timeout_s, "block_when_congested": lockstep}
-    if s.zenoh_mode == "client":
+    common: dict[str, Any] = {"formation": s.formation, "receive_timeout_s": s.receive_timeout_s,
+                              "block_when_congested": lockstep}  # fmt: skip
+    tls = Path(s.zenoh_tls_dir) if s.zenoh_tls_dir else None
+    if s.zenoh_mode == "client":  # the router enforces the access control: the vehicle's only remote is it
+        if tls is not None:
+            common["extra"] = session_settings(tls, member_name(vehicle_id), s.formation, enforce=False)
         return ZenohConfig(mode="client", listen=[], connect=list(s.router_endpoints), **common)
-    own = f"tcp/{s.zenoh_host}:{s.zenoh_ports[vehicle_id - 1]}"
-    peer = f"tcp/{s.zenoh_host}:{s.zenoh_ports[2 - vehicle_id]}"
+    scheme = "tcp" if tls is None else "tls"
+    if tls is not None:
+        common["extra"] = session_settings(tls, member_name(vehicle_id), s.formation, enforce=True)
+    own = _endpoint(s.zenoh_host, s.zenoh_ports[vehicle_id - 1], scheme)
+    peer = _endpoint(s.zenoh_host, s.zenoh_ports[2 - vehicle_id], scheme)
     return ZenohConfig(mode="peer", listen=[own], connect=[peer] if vehicle_id == 2 else [], **common)

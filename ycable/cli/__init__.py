@@ -10,7 +10,7 @@ import argparse
 from collections.abc import Sequence
 
 from ycable.cli.common import EXIT_INTERRUPTED, EXIT_RUNTIME_ERROR, EXIT_USAGE, Register, UsageError, eprint
-from ycable.cli.keys import register_keygen
+from ycable.cli.keys import register_certs, register_keygen
 from ycable.cli.mocap import register_mocap_relay
 from ycable.cli.processes import register_flightstack, register_offboard, register_plant, register_px4_position
 from ycable.cli.runs import register_plot, register_sitl
@@ -30,6 +30,7 @@ SUBCOMMANDS: list[Register] = [
     register_inspect,
     register_mocap_relay,
     register_keygen,
+    register_certs,
 ]
 
 
