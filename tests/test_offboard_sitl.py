@@ -23,6 +23,7 @@ from pymavlink import mavutil
 
 from ground.offboard_config import load_offboard
 from ground.signing_key import write_key_file
+from zenoh_link.certs import make_formation_certs
 
 pytestmark = pytest.mark.processes  # ycable sitl --offboard: real processes
 
@@ -134,15 +135,18 @@ def ardupilot_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """ArduCopter-like vehicles on an exact estimate: ArduPilot's EKF error on mocap is not measured (the
     PX4 one of sim_estimate.toml would be a guess), so this flies the control path alone. With MAVLink
     signing on (issue 13): the vehicles sign (ArduPilot does) and the controllers sign their autopilot
-    links with the same key ([signing] of sitl.toml and offboard.toml)."""
+    links with the same key ([signing] of sitl.toml and offboard.toml); the controllers' Zenoh link runs
+    over mutual TLS with access control ([zenoh] tls_dir)."""
     base = tmp_path_factory.mktemp("offboard_ap")
     out, cfg = base / "run", base / "configs"
     shutil.copytree(REPO / "configs", cfg)
     write_key_file(cfg / "formation.key")
-    for name, key in (("sitl.toml", "key_file"), ("offboard.toml", "autopilot_key_file")):
+    make_formation_certs(cfg / "zenoh_certs")  # and the controllers' Zenoh link over mutual TLS
+    for name, key, value in (("sitl.toml", "key_file", "formation.key"), ("offboard.toml", "autopilot_key_file",
+                             "formation.key"), ("sitl.toml", "tls_dir", "zenoh_certs")):  # fmt: skip
         text = (cfg / name).read_text()
         assert f'{key} = ""' in text
-        (cfg / name).write_text(text.replace(f'{key} = ""', f'{key} = "formation.key"', 1))
+        (cfg / name).write_text(text.replace(f'{key} = ""', f'{key} = "{value}"', 1))
     est = (cfg / "sim_estimate.toml").read_text()
     est, n = re.subn(r"(?m)^(estimator_sigma_[hv]_m) = [0-9.]+", r"\1 = 0.0", est)
     assert n == 2
@@ -176,6 +180,8 @@ def test_ardupilot_climb_rate_path_flies_the_climb_within_the_formation_error(ar
         assert ctl["signing_accepted"] > 1000
         assert not any(v for k, v in ctl.items() if k.startswith("signing_") and k != "signing_accepted")
     assert not any(v[k] for v in plant["vehicles"] for k in v if k.startswith("signing_") and k != "signing_accepted")
+    for i in (1, 2):
+        assert "mutual TLS, access control" in (ardupilot_dir / f"offboard{i}.stderr.log").read_text()
 
 
 def test_ardupilot_dialect_on_the_wire(ardupilot_dir: Path) -> None:
