@@ -80,7 +80,9 @@ def trial(secured: bool, who: str, certs: Path, stranger: Path) -> dict[str, str
             while b.peer_alive and time.monotonic() < deadline:
                 time.sleep(0.01)
             kept_alive = b.peer_alive
-        theirs = [r for r in read if r[3:4] == b"\x01" and len(r) > 20 and r not in {forged(1000 + k) for k in range(20)}]
+        theirs = [
+            r for r in read if r[3:4] == b"\x01" and len(r) > 20 and r not in {forged(1000 + k) for k in range(20)}
+        ]
         return {
             "forged packets accepted by vehicle 2": f"{forged_accepted} of 20",
             "vehicle 1's packets read": f"{len(theirs)} of 20",

@@ -230,6 +230,41 @@ def test_garbage_on_the_hil_port_and_the_zenoh_keys_is_rejected_and_changes_noth
     np.testing.assert_array_equal(res.data, clean_sitl(sitl_dir).data)
 
 
+def test_malformed_inputs_into_every_input_change_nothing(tmp_path: Path, sitl_dir: str) -> None:
+    """Issue 13's fuzz, short (bench/fuzz_inputs.py sends 10^6 per input): 4000 malformed inputs into each
+    of the eight inputs (both HIL ports, both GCS and API links, both Zenoh state keys) while the run flies:
+    every process exits cleanly and the time series is the clean run's, bit for bit."""
+    from ycable.launcher.fuzz_driver import Sender, start_fuzzers
+
+    stop = threading.Event()
+    senders: list[Sender] = []
+    keep: list[object] = []
+
+    def inject(run: SitlRun) -> None:
+        def go() -> None:
+            log0 = run.child("flightstack0").stderr_path
+            while "connected to the plant" not in log0.read_text():
+                time.sleep(0.02)
+            start_fuzzers(run, 4000, 5, stop, senders, keep)
+
+        threading.Thread(target=go, daemon=True).start()
+
+    try:
+        res = run_sitl("scenario4", tmp_path, duration_s=DURATION_S, on_started=inject)
+    finally:
+        stop.set()
+        for t in senders:
+            t.join(5)
+        for k in keep:
+            k.close()  # type: ignore[attr-defined]
+    assert sorted(t.name for t in senders) == ["api1", "api2", "gcs1", "gcs2", "hil1", "hil2", "zenoh1", "zenoh2"]
+    assert all(t.sent > 0 for t in senders), [(t.name, t.sent) for t in senders]
+    stacks = [json.loads((tmp_path / f"vehicle{i}_stats.json").read_text()) for i in (1, 2)]
+    assert all(s["gcs"]["rx_datagrams"] > 100 and s["api"]["rx_datagrams"] > 100 for s in stacks)
+    assert all(s["gcs"]["handler_errors"] == 0 and s["api"]["handler_errors"] == 0 for s in stacks)
+    np.testing.assert_array_equal(res.data, clean_sitl(sitl_dir).data)
+
+
 def test_free_ports_are_distinct_and_bindable() -> None:
     """The launcher's port picker gives distinct, bindable ports (parallel runs never collide)."""
     ports = free_ports(6)
