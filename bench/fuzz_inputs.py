@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ycable.launcher.fuzz_driver import HIL_FRAMES_PER_SEND, Sender, start_fuzzers
+from ycable.launcher.fuzz_driver import HIL_FRAMES_PER_SEND, Sender, once_connected, start_fuzzers
 from ycable.launcher.sitl import SitlRun, run_sitl
 
 
@@ -51,13 +51,7 @@ def main() -> None:
                           for i in (1, 2)]  # fmt: skip
 
         def on_started(run: SitlRun) -> None:
-            def go() -> None:
-                log0 = run.child("flightstack0").stderr_path
-                while "connected to the plant" not in log0.read_text():
-                    time.sleep(0.05)
-                start_fuzzers(run, args.count, args.seed, stop, senders, keep)
-
-            threading.Thread(target=go, daemon=True).start()
+            once_connected(run, lambda: start_fuzzers(run, args.count, args.seed, stop, senders, keep))
 
         t0 = time.perf_counter()
         fuzzed = run_sitl("scenario4", Path(tmp) / "fuzzed", duration_s=args.duration, on_started=on_started)

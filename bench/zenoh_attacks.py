@@ -11,7 +11,6 @@ copy of vehicle 2's certificate. Prints what got through.
 
 from __future__ import annotations
 
-import json
 import logging
 import tempfile
 import time
@@ -25,7 +24,7 @@ from ground.peer_packet import PeerPacket
 from ycable.launcher.children import free_ports
 from zenoh_link.certs import make_formation_certs
 from zenoh_link.codec import encode
-from zenoh_link.peer_link import ZenohPeerLink, key_alive, key_state, peer_endpoints
+from zenoh_link.peer_link import ZenohConfig, ZenohPeerLink, key_alive, key_state, peer_endpoints
 from zenoh_link.security import tls_settings
 
 SETTLE_S = 1.5
@@ -38,14 +37,9 @@ def forged(seq: int) -> bytes:
 
 
 def attacker(endpoints: list[str], tls: dict | None) -> zenoh.Session:
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps("peer"))
-    c.insert_json5("listen/endpoints", "[]")
-    c.insert_json5("connect/endpoints", json.dumps(endpoints))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    if tls is not None:
-        c.insert_json5("transport/link/tls", json.dumps(tls))
-    return zenoh.open(c)
+    """A third session connecting to ``endpoints`` (with ``tls``: mutual-TLS settings, else plain)."""
+    extra = {} if tls is None else {"transport/link/tls": tls}
+    return zenoh.open(ZenohConfig(formation="x", mode="peer", connect=endpoints, extra=extra).to_zenoh())
 
 
 def trial(secured: bool, who: str, certs: Path, stranger: Path) -> dict[str, str]:

@@ -24,6 +24,7 @@ from ground.peer_packet import PeerPacket
 from ground.scenario import load_scenario
 from ycable.harness.sim import Simulation
 from ycable.launcher.children import SitlError, free_ports, port_free
+from ycable.launcher.fuzz_driver import Sender, once_connected, start_fuzzers
 from ycable.launcher.sitl import SitlRun, run_sitl
 from ycable.outputs.result import RunResult
 from zenoh_link.codec import PACKET_SIZE, encode
@@ -206,15 +207,12 @@ def test_garbage_on_the_hil_port_and_the_zenoh_keys_is_rejected_and_changes_noth
 
     def inject(run: SitlRun) -> None:
         def go() -> None:
-            log0 = run.child("flightstack0").stderr_path
-            while "connected to the plant" not in log0.read_text():
-                time.sleep(0.02)
             for target, arg in ((_garbage_hil, run.hil_ports[0]), (_garbage_zenoh, run.zenoh_ports[0])):
                 t = threading.Thread(target=target, args=(arg, stop), daemon=True)
                 t.start()
                 threads.append(t)
 
-        threading.Thread(target=go, daemon=True).start()
+        once_connected(run, go)
 
     try:
         res = run_sitl("scenario4", tmp_path, duration_s=DURATION_S, on_started=inject)
@@ -234,20 +232,12 @@ def test_malformed_inputs_into_every_input_change_nothing(tmp_path: Path, sitl_d
     """Issue 13's fuzz, short (bench/fuzz_inputs.py sends 10^6 per input): 4000 malformed inputs into each
     of the eight inputs (both HIL ports, both GCS and API links, both Zenoh state keys) while the run flies:
     every process exits cleanly and the time series is the clean run's, bit for bit."""
-    from ycable.launcher.fuzz_driver import Sender, start_fuzzers
-
     stop = threading.Event()
     senders: list[Sender] = []
     keep: list[object] = []
 
     def inject(run: SitlRun) -> None:
-        def go() -> None:
-            log0 = run.child("flightstack0").stderr_path
-            while "connected to the plant" not in log0.read_text():
-                time.sleep(0.02)
-            start_fuzzers(run, 4000, 5, stop, senders, keep)
-
-        threading.Thread(target=go, daemon=True).start()
+        once_connected(run, lambda: start_fuzzers(run, 4000, 5, stop, senders, keep))
 
     try:
         res = run_sitl("scenario4", tmp_path, duration_s=DURATION_S, on_started=inject)

@@ -39,15 +39,10 @@ def stranger(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder
 
 
-def raw_session(connect: list[str], tls: dict | None) -> zenoh.Session:
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps("peer"))
-    c.insert_json5("listen/endpoints", "[]")
-    c.insert_json5("connect/endpoints", json.dumps(connect))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    if tls is not None:
-        c.insert_json5("transport/link/tls", json.dumps(tls))
-    return zenoh.open(c)
+def raw_session(endpoints: list[str], tls: dict | None) -> zenoh.Session:
+    """A third session connecting to ``endpoints`` (with ``tls``: mutual-TLS settings, else plain)."""
+    extra = {} if tls is None else {"transport/link/tls": tls}
+    return zenoh.open(ZenohConfig(formation="x", mode="peer", connect=endpoints, extra=extra).to_zenoh())
 
 
 def secured_pair(certs: Path) -> tuple[ZenohConfig, ZenohConfig]:

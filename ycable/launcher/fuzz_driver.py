@@ -108,3 +108,16 @@ def start_fuzzers(
         senders.append(Sender(f"zenoh{v}", count, pf.next, pub.put, stop))
     for t in senders:
         t.start()
+
+
+def once_connected(run: SitlRun, action: Callable[[], None]) -> None:
+    """Call ``action`` on a thread of its own once the flight stacks are connected to the plant (the HIL
+    and Zenoh links are up then), without holding up the launcher."""
+
+    def go() -> None:
+        log0 = run.child("flightstack0").stderr_path
+        while "connected to the plant" not in log0.read_text():
+            time.sleep(0.02)
+        action()
+
+    threading.Thread(target=go, daemon=True).start()
