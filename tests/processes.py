@@ -88,17 +88,26 @@ def serve_fakes(server: Any, fakes: list[Any], lockstep_error: type[BaseExceptio
     return stats, err
 
 
-def signed_config_dir(tmp: Path, tls: bool = False) -> tuple[Path, str]:
-    """configs/ copied with a fresh key in sitl.toml's [signing] and, with ``tls``, fresh certificates in its
-    [zenoh] tls_dir (issue 13's security on); (the folder, the passphrase)."""
-    cfg = tmp / "configs"
-    shutil.copytree(CONFIG_DIR, cfg)
+def secure_configs(cfg: Path, *, sitl_key: bool = True, tls: bool = True, offboard_keys: tuple[str, ...] = ()) -> str:
+    """Turn issue 13's security on in the config folder ``cfg`` (a copy of configs/): a fresh signing key
+    in sitl.toml's [signing] (``sitl_key``) and in offboard.toml's ``offboard_keys`` (gcs_key_file,
+    autopilot_key_file), fresh certificates in [zenoh] tls_dir (``tls``). Returns the passphrase."""
     write_key_file(cfg / "formation.key")
-    text = (cfg / "sitl.toml").read_text()
-    assert 'key_file = ""' in text and 'tls_dir = ""' in text
-    text = text.replace('key_file = ""', 'key_file = "formation.key"', 1)
+    edits = [("sitl.toml", "key_file", "formation.key")] if sitl_key else []
+    edits += [("offboard.toml", k, "formation.key") for k in offboard_keys]
     if tls:
         make_formation_certs(cfg / "zenoh_certs")
-        text = text.replace('tls_dir = ""', 'tls_dir = "zenoh_certs"', 1)
-    (cfg / "sitl.toml").write_text(text)
-    return cfg, (cfg / "formation.key").read_text().strip()
+        edits.append(("sitl.toml", "tls_dir", "zenoh_certs"))
+    for name, key, value in edits:
+        text = (cfg / name).read_text()
+        assert f'{key} = ""' in text, (name, key)
+        (cfg / name).write_text(text.replace(f'{key} = ""', f'{key} = "{value}"', 1))
+    return (cfg / "formation.key").read_text().strip()
+
+
+def signed_config_dir(tmp: Path, tls: bool = False) -> tuple[Path, str]:
+    """configs/ copied into ``tmp`` with signing on (and, with ``tls``, the Zenoh link over mutual TLS);
+    (the folder, the passphrase)."""
+    cfg = tmp / "configs"
+    shutil.copytree(CONFIG_DIR, cfg)
+    return cfg, secure_configs(cfg, tls=tls)

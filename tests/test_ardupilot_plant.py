@@ -8,12 +8,16 @@ half (ArduCopter's EKF and GPS need about 50 s of simulated time before it arms)
 from __future__ import annotations
 
 import json
+import re
+import shutil
 import socket
 from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import secure_configs
 
+from ground.config_file import CONFIG_DIR
 from ycable.launcher.ardupilot_process import ARDUPILOT_DIR_ENV, SERIAL0_BASE, ardupilot_dir
 from ycable.launcher.children import port_free
 from ycable.launcher.sitl_ardupilot import run_sitl_ardupilot
@@ -59,17 +63,33 @@ def test_ycable_offboard_on_two_arducopters_carries_the_payload(tmp_path: Path) 
     # at 0.6 x real time: at 1.0 the plant (1000 Hz lockstep with two ArduCopters, beside two controllers at
     # 100 Hz, on 2 cores) fell up to 1.2 s behind the wall clock twice in three runs, ArduCopter's telemetry in
     # wall time dropped below 60 % of its rate and the controllers rightly handed back
-    result = run_sitl_ardupilot("scenario1", tmp_path, ardupilot_dir(), duration_s=25.0, first_instance=FIRST,
-                                speed=0.6)  # fmt: skip
+    # with issue 13's security on: the launcher stores the signing key in each ArduCopter (SETUP_SIGNING on
+    # SERIAL0), the controllers check what it sends with it, and their Zenoh link runs over mutual TLS
+    cfg = tmp_path / "configs"
+    shutil.copytree(CONFIG_DIR, cfg)
+    secure_configs(cfg, sitl_key=False, offboard_keys=("autopilot_key_file",))
+    run = tmp_path / "run"
+    result = run_sitl_ardupilot("scenario1", run, ardupilot_dir(), duration_s=25.0, first_instance=FIRST,
+                                speed=0.6, config_dir=cfg)  # fmt: skip
     t = result.col("t_s")
     err = np.abs(result.col("L_m") - result.col("L_d_m"))[t >= 10.0]
     assert t[-1] >= 20.0 and result.summary["all_finite"] and result.summary["slack_events"] == 0
     assert err.max() <= 0.05, f"formation error {err.max():.3f} m"
     assert result.summary["handed_back_because"] == ["mission complete", "peer handed its vehicle back"]
-    stats = [json.loads((tmp_path / f"offboard{i}_stats.json").read_text()) for i in (1, 2)]
+    stats = [json.loads((run / f"offboard{i}_stats.json").read_text()) for i in (1, 2)]
     assert [s["final_mode"] for s in stats] == ["BRAKE", "BRAKE"]
+    for i, s in enumerate(stats, start=1):  # ArduCopter signed what it sent with the stored key
+        counts = {k: v for k, v in s.items() if k.startswith("signing_")}
+        assert counts["signing_accepted"] > 1000 and counts["signing_bad_signature"] == 0, counts
+        assert counts["signing_replayed"] == 0 and counts["signing_too_old"] == 0, counts
+        log = (run / f"offboard{i}.stderr.log").read_text()
+        assert "mutual TLS, access control" in log
+        # the only unsigned frames: what ArduPilot forwards of SITL's motion capture (it cannot sign)
+        refused = re.findall(r"refused (\w+) from (\d+)/(\d+) on the autopilot link: unsigned", log)
+        assert len(refused) == (1 if counts["signing_unsigned"] else 0), (refused, counts)  # logged once
+        assert all(r[0] == "VISION_POSITION_ESTIMATE" for r in refused), refused
     assert all(s["frame"]["engaged_on"]["source"] == "mocap" for s in stats)  # type: ignore[index]
-    plant = json.loads((tmp_path / "plant_stats.json").read_text())
+    plant = json.loads((run / "plant_stats.json").read_text())
     assert plant["vehicles"][0]["gripper_grab_s"], "the launcher closed the hook vehicle's gripper"
     for i in (0, 1):
         assert port_free(SERIAL0_BASE + 10 * (FIRST + i))

@@ -282,7 +282,10 @@ def test_live_udp_shows_both_vehicles(senders: int) -> None:
 @pytest.mark.processes
 def test_ctrl_c_stops_a_live_session_cleanly(senders: int) -> None:
     cmd = [sys.executable, "-m", "ycable", "inspect", f"udpin:127.0.0.1:{senders}", "--refresh", "0.2"]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # Ctrl-C as from a terminal: a shell without job control starts background jobs with SIGINT ignored,
+    # and a child inherits that (a `make test &` once failed here so); the terminal's default is restored
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     try:
         assert proc.stdout is not None
         first = proc.stdout.readline()  # the first block is out: the loop is running

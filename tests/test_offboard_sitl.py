@@ -19,11 +19,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import secure_configs
 from pymavlink import mavutil
 
 from ground.offboard_config import load_offboard
-from ground.signing_key import write_key_file
-from zenoh_link.certs import make_formation_certs
 
 pytestmark = pytest.mark.processes  # ycable sitl --offboard: real processes
 
@@ -34,9 +33,14 @@ SETTLE_S = 10.0  # scenario 1 hovers for its first 10 s: the UDE converges from 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("offboard") / "run"
+    """PX4-like vehicles, with the security PX4 allows on (issue 13): the controllers' Zenoh link over mutual
+    TLS and their ground-station links signed (PX4 v1.16 cannot sign its own link)."""
+    base = tmp_path_factory.mktemp("offboard")
+    out, cfg = base / "run", base / "configs"
+    shutil.copytree(REPO / "configs", cfg)
+    secure_configs(cfg, sitl_key=False, offboard_keys=("gcs_key_file",))
     argv = [sys.executable, "-m", "ycable", "sitl", "scenario1", "--offboard", "--speed", str(SPEED),
-            "--free-ports", "--out", str(out), "--json", "--no-plots"]  # fmt: skip
+            "--free-ports", "--out", str(out), "--json", "--no-plots", "--config-dir", str(cfg)]  # fmt: skip
     proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-4000:]
     (out / "cli_stdout.json").write_text(proc.stdout)
@@ -140,13 +144,7 @@ def ardupilot_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     base = tmp_path_factory.mktemp("offboard_ap")
     out, cfg = base / "run", base / "configs"
     shutil.copytree(REPO / "configs", cfg)
-    write_key_file(cfg / "formation.key")
-    make_formation_certs(cfg / "zenoh_certs")  # and the controllers' Zenoh link over mutual TLS
-    for name, key, value in (("sitl.toml", "key_file", "formation.key"), ("offboard.toml", "autopilot_key_file",
-                             "formation.key"), ("sitl.toml", "tls_dir", "zenoh_certs")):  # fmt: skip
-        text = (cfg / name).read_text()
-        assert f'{key} = ""' in text
-        (cfg / name).write_text(text.replace(f'{key} = ""', f'{key} = "{value}"', 1))
+    secure_configs(cfg, offboard_keys=("autopilot_key_file", "gcs_key_file"))
     est = (cfg / "sim_estimate.toml").read_text()
     est, n = re.subn(r"(?m)^(estimator_sigma_[hv]_m) = [0-9.]+", r"\1 = 0.0", est)
     assert n == 2
@@ -207,6 +205,17 @@ def test_ardupilot_dialect_on_the_wire(ardupilot_dir: Path) -> None:
     assert np.all((th >= 0) & (th <= 1))
     assert abs(np.median(th) - 0.5) < 0.05  # mostly "hold altitude" or a gentle climb
     assert th.max() > 0.55  # the climb was asked for
+
+
+def test_the_px4_run_was_secured(run_dir: Path) -> None:
+    """The controllers' Zenoh link ran over mutual TLS with access control, and every frame their GCS links
+    sent was signed (the figures above are of that run)."""
+    for i in (1, 2):
+        assert "mutual TLS, access control" in (run_dir / f"offboard{i}.stderr.log").read_text()
+        log = mavutil.mavlink_connection(str(run_dir / f"offboard{i}_gcs.tlog"))
+        frames = [m for m in iter(lambda log=log: log.recv_match(), None) if m.get_type() != "BAD_DATA"]
+        log.close()
+        assert len(frames) > 100 and all(m.get_msgbuf()[2] & 0x01 for m in frames)
 
 
 def test_plot_from_the_controllers_ground_station_tlogs(run_dir: Path) -> None:

@@ -17,6 +17,7 @@ from typing import Any
 
 from pymavlink import mavutil
 
+from mavlink_bridge import signing as sig
 from mavlink_bridge.autopilot import decode_param_value
 from ycable.launcher.children import stop_group
 
@@ -186,3 +187,19 @@ def command(conn: Any, sysid: int, command_id: int, *params: float, timeout_s: f
         if m is not None and m.get_srcSystem() == sysid and m.command == command_id:
             return int(m.result)
     raise TimeoutError(f"ArduCopter system {sysid}: no COMMAND_ACK for command {command_id} in {timeout_s:g} s")
+
+
+def setup_signing(conn: Any, sysid: int, key: bytes, timeout_s: float = 10.0) -> None:
+    """Store ``key`` in ArduCopter ``sysid`` as the specification provisions it: SETUP_SIGNING over SERIAL0
+    (``conn``), the link ArduPilot treats as secure (USB on a flight controller); then wait until what it
+    sends is signed with it. Call while disarmed (ArduPilot refuses it armed). TimeoutError otherwise."""
+    conn.mav.setup_signing_send(sysid, 1, list(key), sig.now_ticks())
+    check = sig.Verifier(key)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = conn.recv_match(blocking=True, timeout=0.2)
+        if m is None or m.get_type() == "BAD_DATA" or m.get_srcSystem() != sysid:
+            continue
+        if check.check(m.get_msgbuf(), m.get_msgId(), m.get_srcSystem(), m.get_srcComponent()) == "":
+            return
+    raise TimeoutError(f"ArduCopter system {sysid} does not sign with the key of [signing] autopilot_key_file")

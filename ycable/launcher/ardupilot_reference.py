@@ -65,6 +65,10 @@ def frame_params(frame: str, home: tuple[float, float, float], home1: tuple[floa
         "EK3_SRC1_POSXY": 6, "EK3_SRC1_VELXY": 6, "EK3_SRC1_POSZ": 6, "EK3_SRC1_VELZ": 6,
         "SIM_VICON_GLIT_X": float(n), "SIM_VICON_GLIT_Y": float(e), "SIM_VICON_GLIT_Z": float(d),
         "SIM_VICON_P_SD": VICON_NOISE_M,
+        # SITL's motion capture (SERIAL5, the fourth MAVLink channel: MAV4) cannot sign: with a signing key
+        # stored, ArduPilot would drop its VISION_POSITION_ESTIMATEs ("VisOdom: not healthy") unless
+        # signing is off on that channel (MAVn_OPTIONS bit 0); without a key the option changes nothing
+        "MAV4_OPTIONS": 1,
     }  # fmt: skip
 
 

@@ -35,6 +35,7 @@ from ground.geodesy import geodetic_from_ned
 from ground.offboard_config import load_offboard
 from ground.px4_sim_config import load_px4_sim
 from ground.runconfig import load_run_configs
+from ground.signing_key import load_key
 from ycable.launcher import ardupilot_process as apx
 from ycable.launcher.ardupilot_reference import VICON_ARGS, frame_params, set_origins
 from ycable.launcher.children import STOP_GRACE_S, SitlError, free_ports, offboard_argv, port_free, spawn, ycable_argv
@@ -130,7 +131,10 @@ def run_sitl_ardupilot(
             proc = apx.start_arducopter(binary, k + i, folder, grounds[i], parms, k + i + 1, extra_args=extra)
             run.px4.append((proc, k + i, folder / "arducopter.log"))
         expect = None if ardupilot_only else [np.asarray(starts[i]) - (starts[0][0], starts[0][1], 0.0) for i in (0, 1)]
-        meta["ready_wall_s"] = _boot(run, params, grounds[0], expect, cfgs.sitl.release_hook_vehicle)
+        ocfg_src = load_offboard(cdir / "offboard.toml")
+        key = load_key(ocfg_src.autopilot_key_file) if ocfg_src.autopilot_key_file else None
+        meta["ready_wall_s"] = _boot(run, params, grounds[0], expect, cfgs.sitl.release_hook_vehicle, key)
+        meta["signing"] = key is not None
         urls = [f"tcp:127.0.0.1:{apx.SERIAL0_BASE + 10 * (k + i)}" for i in (0, 1)]
         if ardupilot_only:
             argv = ycable_argv("px4-position", "--autopilot", "ardupilot", "--scenario", scenario, "--out",
@@ -166,10 +170,11 @@ def run_sitl_ardupilot(
 
 
 def _boot(run: Px4Run, params: dict[str, float], origin: tuple[float, ...], expect: list[np.ndarray] | None,
-          hook_vehicle: int) -> list[float]:  # fmt: skip
+          hook_vehicle: int, key: bytes | None = None) -> list[float]:  # fmt: skip
     """Both instances ready, our airframe read back, the hook vehicle's gripper closed on the payload; returns
     each one's seconds to ready. In the shared frame (``expect``: each vehicle's start in it) the EKF origins are
-    set first, all at once, and each EKF's position on its stand is checked against where the plant put it."""
+    set first, all at once, and each EKF's position on its stand is checked against where the plant put it.
+    ``key``: the signing key the controllers' autopilot links use, stored in each ArduCopter (SETUP_SIGNING)."""
     k = run.first_instance
     conns, ready = [], []
     try:
@@ -186,6 +191,9 @@ def _boot(run: Px4Run, params: dict[str, float], origin: tuple[float, ...], expe
             if expect is not None:
                 _check_frame(conns[i], k + i + 1, expect[i])
         apx.close_gripper(conns[hook_vehicle - 1], k + hook_vehicle)
+        if key is not None:
+            for i in (0, 1):
+                apx.setup_signing(conns[i], k + i + 1, key)
     except (RuntimeError, TimeoutError) as exc:
         raise SitlError(f"ArduCopter not ready: {exc}") from exc
     finally:

@@ -112,10 +112,16 @@ def free_first_instance(start: int = 0) -> int:
 
 def offboard_config_for(out: Path, frame: str, source: Path | None = None) -> Path:
     """A copy of offboard.toml in the run folder with ``[frame] source`` = ``frame``."""
-    text = (source or CONFIG_DIR / "offboard.toml").read_text()
+    source = source or CONFIG_DIR / "offboard.toml"
+    text = source.read_text()
     text, n = re.subn(r'(?m)^source = "\w+"', f'source = "{frame}"', text, count=1)
     if n != 1:
         raise ValueError("offboard.toml has no [frame] source line to set")
+    loaded = load_offboard(source)  # the key files, resolved against the source's folder, not the copy's
+    for key in ("gcs_key_file", "autopilot_key_file"):
+        value = getattr(loaded, key)
+        if value:
+            text = re.sub(rf'(?m)^{key} = "[^"]*"', f'{key} = "{value}"', text, count=1)
     path = out / "offboard.toml"
     path.write_text(text)
     return path

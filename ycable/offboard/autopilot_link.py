@@ -157,8 +157,9 @@ class AutopilotLink:
         reason = self._verifier.check(m.get_msgbuf(), m.get_msgId(), m.get_srcSystem(), m.get_srcComponent())
         self.counts[f"signing_{reason}" if reason else "signing_accepted"] += 1
         if reason and self.counts[f"signing_{reason}"] == 1:
-            log.warning("vehicle %d: refused %s from system %d on the autopilot link: %s (further ones only counted)",
-                        self.vehicle_id, m.get_type(), m.get_srcSystem(), reason.replace("_", " "))  # fmt: skip
+            log.warning("vehicle %d: refused %s from %d/%d on the autopilot link: %s (further ones only counted)",
+                        self.vehicle_id, m.get_type(), m.get_srcSystem(), m.get_srcComponent(),
+                        reason.replace("_", " "))  # fmt: skip
         return not reason
 
     def _handle(self, kind: str, m: Any, now_s: float) -> None:
