@@ -17,7 +17,7 @@ import logging
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +42,7 @@ ORIGIN_RECHECK_S = 5.0  # [frame] source = "gps": GPS_GLOBAL_ORIGIN is asked for
 FRAME_MESSAGES = ("GPS_GLOBAL_ORIGIN", "ESTIMATOR_STATUS", "GPS_RAW_INT")
 GCS_SYSID = 255  # until the autopilot is found: then we share its system id, as a companion computer does
 LINK_COUNTS = ("commands", "acks_accepted", "acks_refused", "rx_messages", "rx_bad", "heartbeats",
-               "interval_requests", *sig.STATS)  # fmt: skip
+               "interval_requests", "foreign_address", *sig.STATS)  # fmt: skip
 LINK_ID_AUTOPILOT = 1  # the link id in our signatures on the autopilot link (MAVLink signing)
 
 Event = Callable[[str, str], None]  # (level "info" | "warning" | "error", text)
@@ -109,6 +109,11 @@ class AutopilotLink:
         os.environ["MAVLINK20"] = "1"  # ODOMETRY needs MAVLink 2; mavutil picks the dialect version from this
         mavutil.set_dialect("ardupilotmega")  # common plus ArduPilot's messages
         self.conn: Any = mavutil.mavlink_connection(url, source_system=GCS_SYSID, source_component=ocfg.component_id)
+        # udpin (PX4's offboard port): pymavlink answers every address that ever sent a datagram, and takes
+        # messages from any. Once the autopilot is found, only its address is heard and sent to: PX4 cannot
+        # sign, and a forged LOCAL_POSITION_NED from elsewhere would otherwise be flown on
+        self._udp_server = isinstance(self.conn, mavutil.mavudp) and bool(self.conn.udp_server)
+        self.autopilot_addr: tuple[str, int] | None = None
         try:
             self.conn.mav.robust_parsing = True
             self.tlog = TlogWriter(tlog_path)
@@ -129,6 +134,30 @@ class AutopilotLink:
     def drain(self, now_s: float) -> None:
         """Handle everything that has arrived (bounded per tick)."""
         self._now_s = now_s
+        for m, addr in self._udp_messages() if self._udp_server else self._stream_messages():
+            kind = m.get_type()
+            if kind == "BAD_DATA":
+                self.counts["rx_bad"] += 1
+                continue
+            if self.autopilot_addr is not None and addr != self.autopilot_addr:
+                self.counts["foreign_address"] += 1
+                if self.counts["foreign_address"] == 1:
+                    log.warning("vehicle %d: ignoring MAVLink from %s on the autopilot link (the autopilot is at "
+                                "%s); further ones only counted", self.vehicle_id, addr,
+                                self.autopilot_addr)  # fmt: skip
+                continue
+            if self._verifier is not None and not self._verified(m):
+                continue
+            self.counts["rx_messages"] += 1
+            self.tlog.write(self._stamp_us(), m.get_msgbuf())
+            try:
+                self._handle(kind, m, now_s, addr)
+            except Exception:
+                self.counts["rx_bad"] += 1
+                log.exception("vehicle %d: cannot handle %s", self.vehicle_id, kind)
+
+    def _stream_messages(self) -> Iterator[tuple[Any, tuple[str, int] | None]]:
+        """What has arrived on a stream connection (TCP, serial, udpout), at most MAX_RX_PER_TICK messages."""
         for _ in range(MAX_RX_PER_TICK):
             try:
                 m = self.conn.recv_match(blocking=False)
@@ -138,19 +167,28 @@ class AutopilotLink:
                 continue
             if m is None:
                 return
-            kind = m.get_type()
-            if kind == "BAD_DATA":
-                self.counts["rx_bad"] += 1
-                continue
-            if self._verifier is not None and not self._verified(m):
-                continue
-            self.counts["rx_messages"] += 1
-            self.tlog.write(self._stamp_us(), m.get_msgbuf())
+            yield m, None
+
+    def _udp_messages(self) -> Iterator[tuple[Any, tuple[str, int] | None]]:
+        """udpin: each datagram read here with the address it came from, then parsed whole (pymavlink's own
+        receive would not say which sender a message came from), at most MAX_RX_PER_TICK datagrams."""
+        for _ in range(MAX_RX_PER_TICK):
             try:
-                self._handle(kind, m, now_s)
-            except Exception:
+                data, addr = self.conn.port.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
                 self.counts["rx_bad"] += 1
-                log.exception("vehicle %d: cannot handle %s", self.vehicle_id, kind)
+                log.debug("vehicle %d: receive error: %s", self.vehicle_id, exc)
+                continue
+            try:
+                msgs = self.conn.mav.parse_buffer(data) or []
+            except Exception as exc:  # whatever arrives must not take the loop down
+                self.counts["rx_bad"] += 1
+                log.warning("vehicle %d: bad MAVLink data from %s: %s", self.vehicle_id, addr, exc)
+                continue
+            for m in msgs:
+                yield m, (str(addr[0]), int(addr[1]))
 
     def _verified(self, m: Any) -> bool:
         assert self._verifier is not None
@@ -162,10 +200,10 @@ class AutopilotLink:
                         reason.replace("_", " "))  # fmt: skip
         return not reason
 
-    def _handle(self, kind: str, m: Any, now_s: float) -> None:
+    def _handle(self, kind: str, m: Any, now_s: float, addr: tuple[str, int] | None = None) -> None:
         src = (m.get_srcSystem(), m.get_srcComponent())
         if kind == "HEARTBEAT":
-            self._on_heartbeat(m, src, now_s)
+            self._on_heartbeat(m, src, now_s, addr)
             return
         if src != self.target:
             return  # only the autopilot we fly: not another component or vehicle on the same link
@@ -216,7 +254,7 @@ class AutopilotLink:
         else:  # GPS_RAW_INT: h_acc, v_acc in mm (0: unknown)
             frame.on_gps_raw(now_s, int(m.fix_type), float(m.h_acc) * 1e-3, float(m.v_acc) * 1e-3)
 
-    def _on_heartbeat(self, m: Any, src: tuple[int, int], now_s: float) -> None:
+    def _on_heartbeat(self, m: Any, src: tuple[int, int], now_s: float, addr: tuple[str, int] | None = None) -> None:
         if m.autopilot == M.MAV_AUTOPILOT_INVALID or m.type in (M.MAV_TYPE_GCS, M.MAV_TYPE_ONBOARD_CONTROLLER):
             return
         if self.target is None:
@@ -230,12 +268,14 @@ class AutopilotLink:
                 self.fatal = f"system {src[0]} runs MAV_AUTOPILOT {m.autopilot}, not {self.dialect.name}"
                 return
             self.target = src
+            self.autopilot_addr = addr  # udpin: from here on only this address is heard and sent to
             self.conn.mav.srcSystem = src[0]  # a companion computer shares its vehicle's system id
             if self._signer is not None:
                 self._signer.srcSystem = src[0]
             self.conn.target_system, self.conn.target_component = src
-            log.info("vehicle %d: %s autopilot %d/%d (%s)", self.vehicle_id, self.dialect.name, src[0], src[1],
-                     self.dialect.mode_name(int(m.custom_mode)))  # fmt: skip
+            where = f" at {addr[0]}:{addr[1]}" if addr else ""
+            log.info("vehicle %d: %s autopilot %d/%d (%s)%s", self.vehicle_id, self.dialect.name, src[0], src[1],
+                     self.dialect.mode_name(int(m.custom_mode)), where)  # fmt: skip
             self.request_intervals()
             self._params_since_s = now_s
         if src != self.target:
@@ -272,7 +312,10 @@ class AutopilotLink:
                 sig.advance(packer)
             buf = msg.pack(packer)
             packer.seq = (packer.seq + 1) % 256
-            self.conn.write(buf)
+            if self.autopilot_addr is not None:
+                self.conn.port.sendto(buf, self.autopilot_addr)  # udpin: the autopilot only
+            else:
+                self.conn.write(buf)
             self.tlog.write(self._stamp_us(), buf)
         except OSError as exc:
             log.warning("vehicle %d: send failed: %s", self.vehicle_id, exc)
