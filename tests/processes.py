@@ -14,9 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from ground.config_file import CONFIG_DIR
-from ground.signing_key import write_key_file
 from ycable.launcher.children import free_ports
-from zenoh_link.certs import make_formation_certs
+from ycable.launcher.secure_configs import secure_configs
 
 REPO = Path(__file__).resolve().parents[1]
 N_PORTS = 9  # sitl.toml's ports of one run (SitlConfig.all_ports)
@@ -86,23 +85,6 @@ def serve_fakes(server: Any, fakes: list[Any], lockstep_error: type[BaseExceptio
         for t in threads:
             t.join(2.0)
     return stats, err
-
-
-def secure_configs(cfg: Path, *, sitl_key: bool = True, tls: bool = True, offboard_keys: tuple[str, ...] = ()) -> str:
-    """Turn issue 13's security on in the config folder ``cfg`` (a copy of configs/): a fresh signing key
-    in sitl.toml's [signing] (``sitl_key``) and in offboard.toml's ``offboard_keys`` (gcs_key_file,
-    autopilot_key_file), fresh certificates in [zenoh] tls_dir (``tls``). Returns the passphrase."""
-    write_key_file(cfg / "formation.key")
-    edits = [("sitl.toml", "key_file", "formation.key")] if sitl_key else []
-    edits += [("offboard.toml", k, "formation.key") for k in offboard_keys]
-    if tls:
-        make_formation_certs(cfg / "zenoh_certs")
-        edits.append(("sitl.toml", "tls_dir", "zenoh_certs"))
-    for name, key, value in edits:
-        text = (cfg / name).read_text()
-        assert f'{key} = ""' in text, (name, key)
-        (cfg / name).write_text(text.replace(f'{key} = ""', f'{key} = "{value}"', 1))
-    return (cfg / "formation.key").read_text().strip()
 
 
 def signed_config_dir(tmp: Path, tls: bool = False) -> tuple[Path, str]:

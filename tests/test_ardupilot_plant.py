@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from processes import secure_configs
 
 from ground.config_file import CONFIG_DIR
 from ycable.launcher.ardupilot_process import ARDUPILOT_DIR_ENV, SERIAL0_BASE, ardupilot_dir
 from ycable.launcher.children import port_free
+from ycable.launcher.secure_configs import secure_configs
 from ycable.launcher.sitl_ardupilot import run_sitl_ardupilot
 
 pytestmark = [

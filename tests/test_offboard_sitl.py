@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from processes import secure_configs
 from pymavlink import mavutil
 
 from ground.offboard_config import load_offboard
+from ycable.launcher.secure_configs import secure_configs
 
 pytestmark = pytest.mark.processes  # ycable sitl --offboard: real processes
 

@@ -1,13 +1,17 @@
-"""Malformed inputs into every input of a running SITL (bench/fuzz_inputs.py, tests/test_sitl.py).
+"""Malformed inputs into every input of a running SITL (bench/fuzz_inputs.py, bench/fuzz_offboard.py,
+tests/test_sitl.py).
 
-One :class:`Sender` thread per input: a second TCP client on each vehicle's HIL port, each flight
-stack's GCS link (sent from the GCS port, where the stacks send), each API link, and a third Zenoh
-session on each vehicle's state key; the inputs come from :mod:`ycable.launcher.fuzz`, seeded.
+One :class:`Sender` thread per input. The lockstep SITL (``start_fuzzers``): a second TCP client on each
+vehicle's HIL port, each flight stack's GCS link (sent from the GCS port, where the stacks send), each
+API link, and a third Zenoh session on each vehicle's state key. The offboard path
+(``start_offboard_fuzzers``): each simulated vehicle's port and each controller's autopilot link. The
+inputs come from :mod:`ycable.launcher.fuzz`, seeded.
 """
 
 from __future__ import annotations
 
 import json
+import re
 import socket
 import threading
 import time
@@ -22,15 +26,18 @@ from zenoh_link.peer_link import key_state
 
 HOST = "127.0.0.1"
 HIL_FRAMES_PER_SEND = 8
+ENGAGED = re.compile(r"formation engaged")  # vehicle 1's controller log: both in OFFBOARD, the mission started
 
 
 class Sender(threading.Thread):
     """Sends ``count`` inputs made by ``make`` with ``send``; counts them and the time it took."""
 
     def __init__(self, name: str, count: int, make: Callable[[], bytes], send: Callable[[bytes], None],
-                 stop: threading.Event) -> None:  # fmt: skip
+                 stop: threading.Event, rate_hz: float | None = None) -> None:  # fmt: skip
+        """``rate_hz``: at most this many inputs a second (None: as fast as the socket takes them)."""
         super().__init__(name=name, daemon=True)
         self.count, self.make, self.send_one, self.stop_event = count, make, send, stop
+        self.period_s = 1.0 / rate_hz if rate_hz else 0.0
         self.sent = 0
         self.errors = 0
         self.wall_s = 0.0
@@ -38,6 +45,10 @@ class Sender(threading.Thread):
     def run(self) -> None:
         t0 = time.perf_counter()
         while self.sent < self.count and not self.stop_event.is_set():
+            if self.period_s:
+                ahead = t0 + self.sent * self.period_s - time.perf_counter()
+                if ahead > 0:
+                    time.sleep(ahead)
             try:
                 self.send_one(self.make())
                 self.sent += 1
@@ -118,6 +129,46 @@ def once_connected(run: SitlRun, action: Callable[[], None]) -> None:
         log0 = run.child("flightstack0").stderr_path
         while "connected to the plant" not in log0.read_text():
             time.sleep(0.02)
+        action()
+
+    threading.Thread(target=go, daemon=True).start()
+
+
+def start_offboard_fuzzers(
+    run: SitlRun,
+    count: int,
+    seed: int,
+    stop: threading.Event,
+    senders: list[Sender],
+    keep: list[Any],
+    rate_hz: float | None = None,
+) -> None:
+    """The offboard path's inputs (``ycable sitl --offboard``): each simulated vehicle's port and each
+    controller's autopilot link (its udpin port), one started Sender each."""
+    s = run.sitl
+    for i in (0, 1):
+        for name, port, offset in (
+            ("vehicle", s.api_local_ports[i], 50),
+            ("autopilot_link", s.api_remote_ports[i], 60),
+        ):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.setblocking(False)
+            keep.append(sock)
+            fz = MavlinkFuzzer(seed + offset + i)
+            senders.append(Sender(f"{name}{i + 1}", count, fz.next,
+                                  lambda d, u=sock, a=(HOST, port): u.sendto(d, a), stop, rate_hz))  # fmt: skip
+    for t in senders:
+        t.start()
+
+
+def once_engaged(run: SitlRun, action: Callable[[], None]) -> None:
+    """Call ``action`` on a thread of its own once the offboard formation is engaged (vehicle 1's controller
+    has started the mission): a flood before it only stretches the take-off past the launcher's margin."""
+
+    def go() -> None:
+        log1 = run.child("offboard1").stderr_path
+        while not (log1.is_file() and ENGAGED.search(log1.read_text())):
+            time.sleep(0.05)
         action()
 
     threading.Thread(target=go, daemon=True).start()
