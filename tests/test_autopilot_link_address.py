@@ -49,6 +49,9 @@ def test_the_udpin_link_hears_and_answers_only_its_autopilots_address(tmp_path: 
     real, rmav = _px4_like(port)
     fake, fmav = _px4_like(port)  # the same system and component ids, another address
     try:
+        # before the autopilot is known: a frame cut short from elsewhere must not swallow its first datagram
+        fake.send(_batch(fmav, 50.0, 500)[:20])
+        time.sleep(0.01)
         real.send(_batch(rmav, 0.0, 1000))
         deadline = time.monotonic() + 5.0
         while link.target is None and time.monotonic() < deadline:
@@ -59,11 +62,14 @@ def test_the_udpin_link_hears_and_answers_only_its_autopilots_address(tmp_path: 
         tel.on_position = lambda now, t, p, v: positions.append(p[0])  # type: ignore[method-assign]
         for k in range(20):
             fake.send(_batch(fmav, 50.0, 2000 + 10 * k))  # 50 m away: a forged position
+            lie = bytearray(_batch(fmav, 50.0, 2000 + 10 * k))
+            lie[1] = 255  # a frame that claims 255 bytes of payload: it must not eat the next datagram
+            fake.send(bytes(lie))
             real.send(_batch(rmav, 0.01 * k, 2000 + 10 * k))
             time.sleep(0.005)
             link.drain(0.1 + 0.01 * k)
         assert positions and all(p < 1.0 for p in positions), positions  # only the real autopilot's
-        assert len(positions) == 20 and link.counts["foreign_address"] == 40
+        assert len(positions) == 20 and link.counts["foreign_address"] == 40  # datagrams, dropped unparsed
         link.heartbeat(10.0)  # what the controller sends goes to the autopilot alone
         time.sleep(0.1)
         with pytest.raises(BlockingIOError):

@@ -116,6 +116,7 @@ class AutopilotLink:
         self.autopilot_addr: tuple[str, int] | None = None
         try:
             self.conn.mav.robust_parsing = True
+            self._rx = self._new_parser()
             self.tlog = TlogWriter(tlog_path)
         except BaseException:
             self.conn.close()
@@ -140,11 +141,7 @@ class AutopilotLink:
                 self.counts["rx_bad"] += 1
                 continue
             if self.autopilot_addr is not None and addr != self.autopilot_addr:
-                self.counts["foreign_address"] += 1
-                if self.counts["foreign_address"] == 1:
-                    log.warning("vehicle %d: ignoring MAVLink from %s on the autopilot link (the autopilot is at "
-                                "%s); further ones only counted", self.vehicle_id, addr,
-                                self.autopilot_addr)  # fmt: skip
+                self._foreign(addr)  # a datagram read before the autopilot was found, from elsewhere
                 continue
             if self._verifier is not None and not self._verified(m):
                 continue
@@ -170,25 +167,45 @@ class AutopilotLink:
             yield m, None
 
     def _udp_messages(self) -> Iterator[tuple[Any, tuple[str, int] | None]]:
-        """udpin: each datagram read here with the address it came from, then parsed whole (pymavlink's own
-        receive would not say which sender a message came from), at most MAX_RX_PER_TICK datagrams."""
+        """udpin: each datagram read here with the address it came from (pymavlink's own receive would not
+        say which sender a message came from), at most MAX_RX_PER_TICK datagrams. A datagram from another
+        address than the autopilot's is dropped unparsed, and each datagram is parsed whole: a partial
+        frame left over is garbage and is discarded, so it cannot swallow the start of the next datagram
+        (a truncated or length-lying frame from anyone corrupted the autopilot's next messages)."""
         for _ in range(MAX_RX_PER_TICK):
             try:
-                data, addr = self.conn.port.recvfrom(65535)
+                data, raw_addr = self.conn.port.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError as exc:
                 self.counts["rx_bad"] += 1
                 log.debug("vehicle %d: receive error: %s", self.vehicle_id, exc)
                 continue
+            addr = (str(raw_addr[0]), int(raw_addr[1]))
+            if self.autopilot_addr is not None and addr != self.autopilot_addr:
+                self._foreign(addr)
+                continue
             try:
-                msgs = self.conn.mav.parse_buffer(data) or []
+                msgs = self._rx.parse_buffer(data) or []
             except Exception as exc:  # whatever arrives must not take the loop down
                 self.counts["rx_bad"] += 1
                 log.warning("vehicle %d: bad MAVLink data from %s: %s", self.vehicle_id, addr, exc)
-                continue
+                msgs = []
+            if self._rx.buf_len() > 0 or not msgs:
+                self._rx = self._new_parser()
             for m in msgs:
-                yield m, (str(addr[0]), int(addr[1]))
+                yield m, addr
+
+    def _new_parser(self) -> Any:
+        parser = type(self.conn.mav)(None)  # the connection's dialect (ardupilotmega: common + ArduPilot's)
+        parser.robust_parsing = True
+        return parser
+
+    def _foreign(self, addr: tuple[str, int]) -> None:
+        self.counts["foreign_address"] += 1
+        if self.counts["foreign_address"] == 1:
+            log.warning("vehicle %d: ignoring MAVLink from %s on the autopilot link (the autopilot is at %s); "
+                        "further ones only counted", self.vehicle_id, addr, self.autopilot_addr)  # fmt: skip
 
     def _verified(self, m: Any) -> bool:
         assert self._verifier is not None
