@@ -145,6 +145,14 @@ class Table:
             raise self.error(name, f"must be one of {', '.join(choices)}, got {value!r}")
         return value
 
+    def path(self, name: str) -> Path | None:
+        """An optional file or folder name: None when absent or empty; relative to the config file's folder."""
+        raw = self.string(name, "")
+        if not raw:
+            return None
+        p = Path(raw).expanduser()
+        return p if p.is_absolute() else Path(self.file).parent / p
+
     def boolean(self, name: str, default: Any = None) -> bool:
         value = self.raw(name, REQUIRED if default is None else default)
         if not isinstance(value, bool):

@@ -172,8 +172,8 @@ def load_offboard(path: str | Path | None = None) -> OffboardConfig:
         ardupilot_guid_timeout_max_s=chk.number("ardupilot_guid_timeout_max_s", gt=0, le=60),
         hover_thrust_tolerance=chk.number("hover_thrust_tolerance", gt=0, lt=1),
         frame=frame,
-        gcs_key_file=signing_key_path(sign, "gcs_key_file", path),
-        autopilot_key_file=signing_key_path(sign, "autopilot_key_file", path),
+        gcs_key_file=signing_key_path(sign, "gcs_key_file"),
+        autopilot_key_file=signing_key_path(sign, "autopilot_key_file"),
         source=str(path),
     )
     for t in (root, link, loop, tel, peer, gcs, mode, lim, thr, ap, chk, frame_t, sign):

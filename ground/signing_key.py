@@ -56,15 +56,12 @@ def load_key(path: str | Path) -> bytes:
     return key_from_passphrase(passphrase)
 
 
-def signing_key_path(t: Table, name: str, path: Path) -> str:
+def signing_key_path(t: Table, name: str) -> str:
     """A signing key file named in a config (relative to the config's folder), checked now: it exists, is
     private and holds a passphrase; '' when the key is absent or empty (signing off)."""
-    raw = t.string(name, "")
-    if not raw:
+    key_path = t.path(name)
+    if key_path is None:
         return ""
-    key_path = Path(raw).expanduser()
-    if not key_path.is_absolute():
-        key_path = path.parent / key_path
     try:
         load_key(key_path)
     except KeyFileError as exc:

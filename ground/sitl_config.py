@@ -72,14 +72,12 @@ def _ident(t: Table, name: str, value: float) -> int:
     return int(value)
 
 
-def _tls_dir(t: Table, path: Path) -> str:
+def _tls_dir(t: Table) -> str:
     """[zenoh] tls_dir, relative to the config's folder; '' (plain TCP) when empty. The files each vehicle
     needs are checked when its link opens (zenoh_link.security), where the error names them."""
-    raw = t.string("tls_dir", "")
-    if not raw:
+    folder = t.path("tls_dir")
+    if folder is None:
         return ""
-    folder = Path(raw).expanduser()
-    folder = folder if folder.is_absolute() else path.parent / folder
     if not (folder / "ca.pem").is_file():
         raise t.error("tls_dir", f"{folder} holds no ca.pem (make the certificates with `ycable certs {folder}`)")
     return str(folder)
@@ -93,7 +91,7 @@ def load_sitl(path: str | Path | None = None) -> SitlConfig:
     mav = root.table("mavlink")
     vm = root.table("vehicle_mode")
     sign = root.table("signing", required=False)
-    key_file = signing_key_path(sign, "key_file", path)
+    key_file = signing_key_path(sign, "key_file")
     hook = vm.number("release_hook_vehicle")
     if hook not in (1, 2):
         raise vm.error("release_hook_vehicle", f"must be 1 or 2 (whose gripper opens the hook), got {hook:g}")
@@ -119,7 +117,7 @@ def load_sitl(path: str | Path | None = None) -> SitlConfig:
         zenoh_host=zen.string("host"),
         zenoh_ports=(zen_base, zen_base + 1),
         router_endpoints=tuple(routers),
-        zenoh_tls_dir=_tls_dir(zen, path),
+        zenoh_tls_dir=_tls_dir(zen),
         receive_timeout_s=zen.number("receive_timeout_s", gt=0),
         peer_wait_s=zen.number("peer_wait_s", gt=0),
         system_ids=(_ident(mav, "system_ids", ids[0]), _ident(mav, "system_ids", ids[1])),

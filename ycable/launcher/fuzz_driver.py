@@ -10,7 +10,6 @@ inputs come from :mod:`ycable.launcher.fuzz`, seeded.
 
 from __future__ import annotations
 
-import json
 import re
 import socket
 import threading
@@ -22,10 +21,11 @@ import zenoh
 
 from ycable.launcher.fuzz import MavlinkFuzzer, PeerFuzzer
 from ycable.launcher.sitl import SitlRun
-from zenoh_link.peer_link import key_state
+from zenoh_link.peer_link import ZenohConfig, key_state
 
 HOST = "127.0.0.1"
 HIL_FRAMES_PER_SEND = 8
+CONNECTED = re.compile(r"connected to the plant")  # a flight stack's log: its HIL link is up
 ENGAGED = re.compile(r"formation engaged")  # vehicle 1's controller log: both in OFFBOARD, the mission started
 
 
@@ -107,11 +107,8 @@ def start_fuzzers(
 
         senders.append(Sender(f"hil{i + 1}", count // HIL_FRAMES_PER_SEND, chunk,
                               lambda d, t=tsock: t.sendall(d), stop))  # fmt: skip
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps("peer"))
-    cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/{HOST}:{p}" for p in s.zenoh_ports]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(cfg)
+    third = ZenohConfig(formation=s.formation, mode="peer", connect=[f"tcp/{HOST}:{p}" for p in s.zenoh_ports])
+    session = zenoh.open(third.to_zenoh())
     keep.append(session)
     for v in (1, 2):
         pub = session.declare_publisher(key_state(s.formation, v))
@@ -121,17 +118,22 @@ def start_fuzzers(
         t.start()
 
 
-def once_connected(run: SitlRun, action: Callable[[], None]) -> None:
-    """Call ``action`` on a thread of its own once the flight stacks are connected to the plant (the HIL
-    and Zenoh links are up then), without holding up the launcher."""
+def once_logged(run: SitlRun, child: str, pattern: re.Pattern[str], action: Callable[[], None]) -> None:
+    """Call ``action`` on a thread of its own once ``child``'s log matches ``pattern``, without holding up
+    the launcher."""
 
     def go() -> None:
-        log0 = run.child("flightstack0").stderr_path
-        while "connected to the plant" not in log0.read_text():
+        log = run.child(child).stderr_path
+        while not (log.is_file() and pattern.search(log.read_text())):
             time.sleep(0.02)
         action()
 
     threading.Thread(target=go, daemon=True).start()
+
+
+def once_connected(run: SitlRun, action: Callable[[], None]) -> None:
+    """``action`` once the flight stacks are connected to the plant (the HIL and Zenoh links are up then)."""
+    once_logged(run, "flightstack0", CONNECTED, action)
 
 
 def start_offboard_fuzzers(
@@ -162,13 +164,6 @@ def start_offboard_fuzzers(
 
 
 def once_engaged(run: SitlRun, action: Callable[[], None]) -> None:
-    """Call ``action`` on a thread of its own once the offboard formation is engaged (vehicle 1's controller
-    has started the mission): a flood before it only stretches the take-off past the launcher's margin."""
-
-    def go() -> None:
-        log1 = run.child("offboard1").stderr_path
-        while not (log1.is_file() and ENGAGED.search(log1.read_text())):
-            time.sleep(0.05)
-        action()
-
-    threading.Thread(target=go, daemon=True).start()
+    """``action`` once the offboard formation is engaged (vehicle 1's controller has started the mission): a
+    flood before it only stretches the take-off past the launcher's margin."""
+    once_logged(run, "offboard1", ENGAGED, action)
