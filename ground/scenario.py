@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 from ground.config_file import CONFIG_DIR, ConfigError, Table, read_toml
+from ground.disturbances import NONE, Disturbances, load_disturbances, merge_overrides
 from ground.reference import CHANNELS, KINDS, ReferenceSpec, Segment
 
 SCENARIO_DIR = CONFIG_DIR / "scenarios"
@@ -32,6 +34,8 @@ class Scenario:
     vehicle_radius_m: float = 0.0
     release_s: float | None = None  # open the release hook at this time (the payload drops)
     source: str = ""
+    disturbances: Disturbances = field(default=NONE)  # [disturbances]: wind, mismatch, measurement and link faults
+    disturb_overrides: tuple[tuple[str, Any], ...] = ()  # the dotted overrides applied (for the SITL processes)
 
     def with_duration(self, duration_s: float) -> Scenario:
         if not duration_s > 0:
@@ -51,9 +55,19 @@ def resolve_scenario_path(name_or_path: str) -> Path:
     return candidate
 
 
-def load_scenario(name_or_path: str) -> Scenario:
+def load_scenario(name_or_path: str, disturb: dict[str, Any] | None = None) -> Scenario:
+    """Load a scenario file; ``disturb`` holds dotted overrides of its ``[disturbances]`` table."""
     path = resolve_scenario_path(name_or_path)
-    root = Table(read_toml(path), path)
+    data = read_toml(path)
+    if disturb:
+        dist = data.get("disturbances", {})
+        if not isinstance(dist, dict):
+            raise ConfigError(path, "disturbances", "must be a table")
+        try:
+            data["disturbances"] = merge_overrides(dist, disturb)
+        except ValueError as exc:
+            raise ConfigError(path, "disturbances", str(exc)) from None
+    root = Table(data, path)
     init = root.table("initial")
     plant = root.table("plant")
     logt = root.table("log")
@@ -105,6 +119,8 @@ def load_scenario(name_or_path: str) -> Scenario:
         vehicle_radius_m=radius,
         release_s=release_s,
         source=str(path),
+        disturbances=load_disturbances(root, -init.vector("vehicle1_pos_ned_m", 3)[2]),
+        disturb_overrides=tuple((disturb or {}).items()),
     )
     for t in (root, init, plant, logt, ref):
         t.done()

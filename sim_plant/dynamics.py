@@ -41,7 +41,8 @@ P_JX, P_JY, P_JZ, P_JR = 4, 5, 6, 7
 P_KDRAG, P_G = 8, 9
 P_ARM, P_KF, P_KM, P_WMAX, P_TAU_M = 10, 11, 12, 13, 14
 P_IDEAL, P_RELEASED, P_FIX_QUADS, P_KDRAG_P = 15, 16, 17, 18
-PARAM_SIZE = 19
+P_WIND = 19  # 19..21: the air's velocity, NED [m/s] (drag acts on the velocity relative to it)
+PARAM_SIZE = 22
 
 # --- per-evaluation diagnostics written by the derivative ----------------------------------
 D_TENSION = 0  # T_p [N], positive when taut
@@ -247,10 +248,13 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
             V_ned[i, k] = R[i, k, 0] * y[o + VEL_B] + R[i, k, 1] * y[o + VEL_B + 1] + R[i, k, 2] * y[o + VEL_B + 2]
         rotor_thrusts(y[o + ROTOR : o + ROTOR + 4], prm[P_KF], thrust)
         F = thrust[0] + thrust[1] + thrust[2] + thrust[3]
-        speed = math.sqrt(V_ned[i, 0] ** 2 + V_ned[i, 1] ** 2 + V_ned[i, 2] ** 2)
+        ax = V_ned[i, 0] - prm[P_WIND]
+        ay = V_ned[i, 1] - prm[P_WIND + 1]
+        az = V_ned[i, 2] - prm[P_WIND + 2]
+        speed = math.sqrt(ax * ax + ay * ay + az * az)  # airspeed: the velocity relative to the air
         for k in range(3):
-            # thrust along -z_B, gravity, air drag (3)
-            drag[i, k] = -0.5 * kdrag * speed * V_ned[i, k]
+            # thrust along -z_B, gravity, air drag (3) on the air-relative velocity
+            drag[i, k] = -0.5 * kdrag * speed * (V_ned[i, k] - prm[P_WIND + k])
             Fapp[i, k] = -F * R[i, k, 2] + drag[i, k]
         Fapp[i, 2] += mq * g
 
@@ -272,7 +276,10 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
                 acc[i, k] = 0.0 if (fix_bits >> i) & 1 else Fapp[i, k] / mq
         dy[PAYLOAD : PAYLOAD + 4] = 0.0
     else:
-        speed_p = math.sqrt(pk[3] ** 2 + pk[4] ** 2 + pk[5] ** 2)
+        rel_p = np.empty(3)  # the payload's velocity relative to the air
+        for k in range(3):
+            rel_p[k] = pk[3 + k] - prm[P_WIND + k]
+        speed_p = math.sqrt(rel_p[0] ** 2 + rel_p[1] ** 2 + rel_p[2] ** 2)
         b = np.empty(3)
         w = np.empty(3)
         g1 = np.empty(3)
@@ -289,7 +296,7 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
             for m in range(3):
                 jf += r0 * pk[15 + 3 * k + m] * Fapp[0, m] + r1 * pk[24 + 3 * k + m] * Fapp[1, m]
                 jg += r0 * pk[15 + 3 * k + m] * g1[m] + r1 * pk[24 + 3 * k + m] * g2[m]
-            b[k] = -0.5 * prm[P_KDRAG_P] * speed_p * pk[3 + k] - mp * pk[33 + k] - jf
+            b[k] = -0.5 * prm[P_KDRAG_P] * speed_p * rel_p[k] - mp * pk[33 + k] - jf
             w[k] = pk[6 + k] + jg
         b[2] += mp * g
         ncb = pk[6] * b[0] + pk[7] * b[1] + pk[8] * b[2]

@@ -16,6 +16,7 @@ from ground.config import VehicleParams
 from ground.kinematics import rot_body_to_ned
 from ground.log_rows import TRUTH_SIZE
 from sim_plant import dynamics as dyn
+from sim_plant.wind import WindField
 
 log = logging.getLogger("sim_plant")
 
@@ -74,8 +75,14 @@ class Plant:
         pos2_ned_m: tuple[float, float, float],
         rate_hz: float = 1000.0,
         fix_quads: bool = False,
+        wind: WindField | None = None,
+        actuation_delay_ticks: int = 0,
     ) -> None:
+        """``wind``: the air's velocity, one sample per ``step`` call (a tick); ``actuation_delay_ticks``: the
+        motor commands of a tick reach the rotors that many ``step`` calls later (the first ticks: hover)."""
         self.vehicle = vehicle
+        self.wind = wind
+        self.ticks = 0  # step() calls: the tick the wind and the actuation delay count in
         self.dt_s = 1.0 / rate_hz
         self.prm = param_vector(vehicle, fix_quads)
         self.y = np.zeros(dyn.STATE_SIZE)
@@ -99,6 +106,8 @@ class Plant:
             o = dyn.QUAD_STRIDE * i + dyn.ROTOR
             self.y[o : o + 4] = hover_w
             self.w_cmd[4 * i : 4 * i + 4] = hover_w
+        self._cmd_ring = np.tile(self.w_cmd, (actuation_delay_ticks + 1, 1))  # rotor-speed commands of the last ticks
+        self._w_applied = self.w_cmd.copy()
         self._scratch = np.zeros((3, 3))
         self._rot = np.zeros((3, 3))
         self.hover_command = hover_w / vehicle.rotor.max_speed_rad_s
@@ -178,7 +187,16 @@ class Plant:
 
         Raises PlantFault (state kept at the last good step) if the model's domain is left.
         """
-        min_tp, status = dyn.rk4_steps(self.y, self.w_cmd, self.prm, self.dt_s, n, self.diag)
+        w = self.w_cmd
+        if self.wind is not None:
+            self.prm[dyn.P_WIND : dyn.P_WIND + 3] = self.wind.sample(self.ticks)
+        ring = self._cmd_ring
+        if ring.shape[0] > 1:  # the delayed commands: this tick's in, the oldest out
+            ring[self.ticks % ring.shape[0]] = w
+            w = self._w_applied
+            w[:] = ring[(self.ticks + 1) % ring.shape[0]]
+        self.ticks += 1
+        min_tp, status = dyn.rk4_steps(self.y, w, self.prm, self.dt_s, n, self.diag)
         if status != dyn.STATUS_OK:
             self.t_s = self.steps * self.dt_s
             raise PlantFault(FAULT_REASONS[status], self.t_s)

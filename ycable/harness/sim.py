@@ -12,13 +12,15 @@ from collections.abc import Callable
 
 import numpy as np
 
-from flightstack.peer import InProcessPeerBus
+from flightstack.peer import FaultyPeerBus, InProcessPeerBus
 from flightstack.trajectory import mission_trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from ground.config import Gains, VehicleParams
+from ground.disturbances import whole_ticks
 from ground.log_rows import PLANT_ROW, STACK_ROW
 from ground.scenario import Scenario
-from sim_plant.plant import Plant, PlantFault
+from sim_plant.disturbed_plant import build_plant
+from sim_plant.plant import PlantFault
 from ycable.outputs.result import RunInfo, RunResult, build_result
 
 
@@ -55,8 +57,14 @@ class Simulation:
         self.substeps = _ticks_ratio(plant_hz, gains.attitude_hz, "plant rate vs attitude rate")
         self.log_every = _ticks_ratio(gains.attitude_hz, scenario.log_rate_hz, "attitude rate vs log rate")
         self.trajectory = mission_trajectory(scenario, vehicle)  # refused before anything is built
-        self.plant = Plant(vehicle, scenario.pos1_ned_m, scenario.pos2_ned_m, plant_hz)
-        self.bus = InProcessPeerBus()
+        self.disturbed = build_plant(scenario, vehicle, gains.attitude_hz, plant_hz)
+        self.plant = self.disturbed.plant
+        link = scenario.disturbances.link
+        if link.active:
+            delay = whole_ticks(link.delay_s, gains.position_hz, scenario.source, "link.delay_s")
+            self.bus: InProcessPeerBus = FaultyPeerBus(link.loss, delay, scenario.disturbances.seed)
+        else:
+            self.bus = InProcessPeerBus()
         self.stacks = [
             FlightStack(1, vehicle, gains, self.bus.link(1), self.trajectory, ude_enabled),
             FlightStack(2, vehicle, gains, self.bus.link(2), None, ude_enabled),
@@ -64,10 +72,11 @@ class Simulation:
         self.meas = [Measurements(), Measurements()]
 
     def measure(self, i: int) -> Measurements:
-        """Perfect state measurement of vehicle i (index 0/1), like a mocap/odometry feed."""
+        """Vehicle i's (index 0/1) state estimate now, like a mocap/odometry feed: the truth, or with the
+        scenario's measurement errors."""
         m = self.meas[i]
         m.t_s = self.plant.t_s
-        self.plant.read_vehicle(i, m.pos_ned_m, m.vel_ned_m_s, m.euler_rad, m.omega_b_rad_s)
+        self.disturbed.estimate(i, m.pos_ned_m, m.vel_ned_m_s, m.euler_rad, m.omega_b_rad_s)
         return m
 
     def run(self, progress: Callable[[float], None] | None = None) -> RunResult:

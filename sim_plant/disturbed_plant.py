@@ -1,0 +1,67 @@
+"""A scenario's ``[disturbances]`` made into the parts that apply them, the same for every harness.
+
+The in-process harness and the SITL plant server both build their plant and their measurement path
+here, so a seeded disturbance gives the same run in one process and in lockstep SITL."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ground.config import VehicleParams
+from ground.disturbances import whole_ticks
+from ground.scenario import Scenario
+from sim_plant.measurement_errors import STATE_ROW, MeasurementErrors
+from sim_plant.mismatch import true_vehicle
+from sim_plant.plant import Plant
+from sim_plant.wind import WindField
+
+
+@dataclass
+class DisturbedPlant:
+    """The plant with the true (mismatched) vehicle, the wind and the actuation delay, and each vehicle's
+    measurement errors (None when the measurement is perfect: the nominal path reads the truth as before)."""
+
+    plant: Plant
+    measurement: list[MeasurementErrors] | None
+    truth: np.ndarray  # scratch: one vehicle's true state row
+
+    def estimate(self, i: int, pos: np.ndarray, vel: np.ndarray, eul: np.ndarray, om: np.ndarray) -> None:
+        """Vehicle i's estimate now (at the plant's tick) into the given arrays (the truth without errors)."""
+        if self.measurement is None:
+            self.plant.read_vehicle(i, pos, vel, eul, om)
+            return
+        row = self.truth
+        self.plant.read_vehicle(i, row[0:3], row[3:6], row[6:9], row[9:12])
+        est = self.measurement[i].apply(self.plant.ticks, row)
+        pos[:] = est[0:3]
+        vel[:] = est[3:6]
+        eul[:] = est[6:9]
+        om[:] = est[9:12]
+
+
+def build_plant(scenario: Scenario, vehicle: VehicleParams, attitude_hz: float, plant_hz: float) -> DisturbedPlant:
+    """The plant of a run and its measurement path, from the scenario's ``[disturbances]``; ``vehicle`` is
+    what the controllers are told (vehicle.toml), the plant integrates the mismatched truth."""
+    d = scenario.disturbances
+    src = scenario.source or "scenario"
+    tick_s = 1.0 / attitude_hz
+    wind = None
+    if d.wind.active:
+        wind = WindField(d.wind, -scenario.pos1_ned_m[2], d.seed, tick_s)
+    m = d.measurement
+    delay = whole_ticks(m.delay_s, attitude_hz, src, "measurement.delay_s")
+    act_delay = whole_ticks(m.actuation_delay_s, attitude_hz, src, "measurement.actuation_delay_s")
+    plant = Plant(
+        true_vehicle(vehicle, d.mismatch),
+        scenario.pos1_ned_m,
+        scenario.pos2_ned_m,
+        plant_hz,
+        wind=wind,
+        actuation_delay_ticks=act_delay,
+    )
+    meas = None
+    if m.noisy or delay > 0:
+        meas = [MeasurementErrors(m, d.seed, i, tick_s, delay) for i in (0, 1)]
+    return DisturbedPlant(plant, meas, np.zeros(STATE_ROW))

@@ -1,0 +1,78 @@
+"""What the flight stacks measure when the measurement is not perfect: noise, bias and delay.
+
+One :class:`MeasurementErrors` per vehicle turns the plant's true state of tick k into the estimate
+the flight stack gets, the same in the in-process harness and in the SITL plant server (which puts
+it in ODOMETRY and HIL_SENSOR's gyro). Layout of a state row: position NED [m], velocity NED [m/s],
+Euler angles phi, theta, psi [rad], body rates [rad/s].
+
+- delay: the estimate of tick k is built on the true state of tick k - d (d = delay_s at the
+  attitude rate; before tick d, on tick 0's);
+- noise: per component, white (corr_s = 0) or a first-order Gauss-Markov process with correlation
+  time corr_s, exactly discretised, started stationary: its 1 sigma is the set value either way;
+- bias: constant per run, the set bias plus a per-vehicle draw N(0, bias_sigma^2) (position, attitude).
+
+The draws come from a generator seeded by (seed, vehicle), in blocks, so they depend on the tick
+only: asking for tick k twice (a reset and the first tick) gives the same estimate.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ground.disturbances import MeasurementErrors as Spec
+
+STATE_ROW = 12
+POS, VEL, ATT, RATE = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
+BLOCK_TICKS = 4096
+
+
+def wrap_pi(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+class MeasurementErrors:
+    """One vehicle's measurement errors; ``apply(k, row)`` turns tick k's true row into its estimate."""
+
+    def __init__(self, spec: Spec, seed: int, vehicle_index: int, dt_s: float, delay_ticks: int) -> None:
+        self.spec = spec
+        self.delay = delay_ticks
+        self.rng = np.random.default_rng(np.random.SeedSequence([seed, 0x6D656173, vehicle_index]))  # "meas"
+        self.sigma = np.repeat([spec.pos_noise_m, spec.vel_noise_m_s, spec.att_noise_rad, spec.rate_noise_rad_s], 3)
+        bias = np.concatenate([spec.pos_bias_m, spec.vel_bias_m_s, spec.att_bias_rad, spec.rate_bias_rad_s])
+        drawn = self.rng.standard_normal(6)  # always drawn: the noise that follows is the same with or without it
+        bias[POS] += spec.pos_bias_sigma_m * drawn[:3]
+        bias[ATT] += spec.att_bias_sigma_rad * drawn[3:]
+        self.bias = bias
+        self.a = math.exp(-dt_s / spec.corr_s) if spec.corr_s > 0 else 0.0
+        self.b = math.sqrt(1.0 - self.a * self.a)
+        self.noise = self.sigma * self.rng.standard_normal(STATE_ROW)  # stationary start
+        self.history = np.zeros((delay_ticks + 1, STATE_ROW))  # ring of true rows, tick k at k % (d + 1)
+        self._draws = np.zeros((BLOCK_TICKS, STATE_ROW))
+        self._k0 = -BLOCK_TICKS
+        self.k = -1
+        self.out = np.zeros(STATE_ROW)
+
+    def apply(self, k: int, truth: np.ndarray) -> np.ndarray:
+        """Tick k's estimate from its true row (a view; ticks in order, a repeated tick returns the same)."""
+        if k == self.k:
+            return self.out
+        if k != self.k + 1:
+            raise RuntimeError(f"measurement asked for tick {k} after tick {self.k}: ticks come in order")
+        self.k = k
+        d = self.delay
+        if k == 0:
+            self.history[:] = truth  # before tick d the estimate shows tick 0
+        self.history[k % (d + 1)] = truth
+        if k > 0:
+            if k >= self._k0 + BLOCK_TICKS:
+                self._k0 = k
+                self.rng.standard_normal(out=self._draws)
+            self.noise *= self.a
+            self.noise += self.b * self.sigma * self._draws[k - self._k0]
+        out = self.out
+        np.add(self.history[(k - d) % (d + 1)], self.bias, out=out)  # before tick d: slot still holds tick 0
+        out += self.noise
+        out[8] = wrap_pi(out[8])
+        return out
