@@ -153,6 +153,25 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, parsed
 
 
+def format_override(key: str, value: Any) -> str:
+    """The inverse of :func:`parse_override`: ``key=<TOML value>`` (numbers, booleans, strings, lists)."""
+    return f"{key}={_toml_value(value)}"
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise ValueError(f"cannot write {v!r} as a TOML value")
+
+
 def merge_overrides(table: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     """A copy of ``table`` with each dotted key set (sub-tables created as needed)."""
     out = copy.deepcopy(table)

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from ground.config import Gains, VehicleParams, load_gains, load_vehicle
 from ground.config_file import CONFIG_DIR
+from ground.disturbances import parse_override
 from ground.offboard_gains import OffboardGains, load_offboard_gains
 from ground.scenario import Scenario, load_scenario
 from ground.sitl_config import SitlConfig, load_sitl
@@ -27,6 +29,7 @@ def load_run_configs(
     config_dir: Path | None = None,
     duration_s: float | None = None,
     epsilon: float | None = None,
+    disturb: dict[str, Any] | None = None,
 ) -> RunConfigs:
     """Load the config files (from ``config_dir`` or the repo's configs/) with CLI overrides.
 
@@ -36,7 +39,7 @@ def load_run_configs(
     candidate = base / "scenarios" / f"{scenario}.toml"
     if config_dir and candidate.is_file():
         name = str(candidate)
-    sc = load_scenario(name)
+    sc = load_scenario(name, disturb)
     if duration_s is not None:
         sc = sc.with_duration(duration_s)
     gains = load_gains(base / "gains.toml")
@@ -47,6 +50,18 @@ def load_run_configs(
     og_path = base / "offboard_gains.toml"
     og = load_offboard_gains(og_path if og_path.is_file() else None)
     return RunConfigs(sc, load_vehicle(base / "vehicle.toml"), gains, sitl, og)
+
+
+DISTURB_HELP = (
+    "set a key of the scenario's [disturbances] (TOML value; repeatable), e.g. wind.mean_ned_m_s=[3,0,0], "
+    'wind.turbulence="light", mismatch.payload_mass=1.2, measurement.pos_noise_m=0.005, link.loss=0.1, seed=7 '
+    "(docs/robustness.md)"
+)
+
+
+def disturb_overrides(texts: list[str] | None) -> dict[str, Any]:
+    """``--disturb KEY=VALUE`` options as dotted overrides of the scenario's [disturbances]."""
+    return dict(parse_override(t) for t in texts or [])
 
 
 PORTS_HELP = (

@@ -26,7 +26,8 @@ from ground.scenario import Scenario
 from ground.sitl_config import SitlConfig
 from mavlink_bridge import hil
 from mavlink_bridge.hil import MavlinkStream
-from sim_plant.plant import Plant, PlantFault
+from sim_plant.disturbed_plant import build_plant
+from sim_plant.plant import PlantFault
 
 log = logging.getLogger("sim_plant")
 
@@ -78,7 +79,13 @@ class PlantServer:
         self.substeps = int(round(ratio))
         self.log_every = int(round(self.exchange_hz / scenario.log_rate_hz))
         self.gt_every = max(1, int(round(self.exchange_hz / sitl.ground_truth_rate_hz)))
-        self.plant = Plant(vehicle, scenario.pos1_ned_m, scenario.pos2_ned_m, scenario.plant_rate_hz)
+        if scenario.disturbances.link.active:
+            raise ValueError(
+                f"{scenario.source}: disturbances.link: the peer link's faults are in-process only (ycable sim); "
+                "in SITL the packets go over Zenoh"
+            )
+        self.disturbed = build_plant(scenario, vehicle, gains.attitude_hz, scenario.plant_rate_hz)
+        self.plant = self.disturbed.plant
         self.sel = selectors.DefaultSelector()
         self.links = [VehicleLink(i, self._listen(sitl.hil_host, port)) for i, port in enumerate(sitl.hil_ports)]
         self.fault: str | None = None
@@ -89,6 +96,7 @@ class PlantServer:
         self.t_sensors_s = 0.0
         self.t_answers_s = 0.0
         self._scratch = np.zeros((6, 3))
+        self._truth = np.zeros((4, 3))  # pos, vel NED, Euler, rates: the truth when the estimate has errors
         self._rot = np.zeros((3, 3))
 
     # -- sockets ----------------------------------------------------------------------------------
@@ -195,16 +203,22 @@ class PlantServer:
             if link.lost or link.stream is None:
                 continue
             i = link.index
-            p.read_vehicle(i, pos, vel_ned, eul, om)
+            self.disturbed.estimate(i, pos, vel_ned, eul, om)  # what the flight stack measures: ODOMETRY, gyro
+            t_pos, t_vel, t_eul, t_om = self._truth if self.disturbed.measurement else (pos, vel_ned, eul, om)
+            if self.disturbed.measurement:
+                p.read_vehicle(i, t_pos, t_vel, t_eul, t_om)
             R = self._rot
-            rot_body_to_ned(eul[0], eul[1], eul[2], R)
+            rot_body_to_ned(t_eul[0], t_eul[1], t_eul[2], R)
             specific = p.accel_ned(i).copy()
             specific[2] -= p.vehicle.gravity_m_s2
             np.dot(R.T, specific, out=acc_b)
+            if self.disturbed.measurement:  # the velocity in the estimate's body axes
+                rot_body_to_ned(eul[0], eul[1], eul[2], R)
             np.dot(R.T, vel_ned, out=vel_b)
             msgs = [hil.hil_sensor(t_us, acc_b, om), hil.odometry(t_us, pos, eul, vel_b, om)]
             if k % self.gt_every == 0 or self._truth_now:
-                msgs[1:1] = [hil.hil_state_quaternion(t_us, pos, eul, om, vel_ned, acc_b), *self._payload_truth(t_us)]
+                truth = hil.hil_state_quaternion(t_us, t_pos, t_eul, t_om, t_vel, acc_b)
+                msgs[1:1] = [truth, *self._payload_truth(t_us)]
             if self._event is not None:
                 msgs.insert(0, hil.statustext(*self._event))
             try:

@@ -13,7 +13,7 @@ from typing import Any, TextIO
 
 from ground.config import Gains, VehicleParams, load_gains, load_vehicle
 from ground.config_file import CONFIG_DIR
-from ground.disturbances import parse_override
+from ground.runconfig import DISTURB_HELP, disturb_overrides
 from ground.scenario import Scenario, load_scenario
 from ycable.outputs import run_folder as output
 from ycable.tools.argtypes import positive_float
@@ -116,7 +116,9 @@ def load_setup(args: argparse.Namespace) -> Setup:
     config_dir = Path(args.config_dir) if args.config_dir else CONFIG_DIR
     vehicle = load_vehicle(config_dir / "vehicle.toml")
     gains = load_gains(config_dir / "gains.toml")
-    scenario = load_scenario(_scenario_source(args.scenario, config_dir), disturb_overrides(args))
+    scenario = load_scenario(
+        _scenario_source(args.scenario, config_dir), disturb_overrides(getattr(args, "disturb", None))
+    )
     if args.duration is not None:
         scenario = scenario.with_duration(args.duration)
     return Setup(scenario, vehicle, gains)
@@ -136,26 +138,10 @@ def prepare_out_dir(out: str | None, label: str) -> Path:
     return path
 
 
-def disturb_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """The ``--disturb KEY=VALUE`` options as dotted overrides of the scenario's [disturbances]."""
-    return dict(parse_override(text) for text in getattr(args, "disturb", None) or [])
-
-
-def add_disturb_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--disturb",
-        action="append",
-        metavar="KEY=VALUE",
-        help="set a key of the scenario's [disturbances] (TOML value; repeatable), e.g. wind.mean_ned_m_s=[3,0,0], "
-        'wind.turbulence="light", mismatch.payload_mass=1.2, measurement.pos_noise_m=0.005, link.loss=0.1, seed=7 '
-        "(docs/robustness.md)",
-    )
-
-
 def add_run_options(p: argparse.ArgumentParser) -> None:
     """Options shared by every command that runs the in-process simulation."""
     p.add_argument("scenario", metavar="SCENARIO", help="scenario name (scenario1) or path to a scenario TOML")
-    add_disturb_option(p)
+    p.add_argument("--disturb", action="append", metavar="KEY=VALUE", help=DISTURB_HELP)
     p.add_argument("--no-ude", action="store_true", help="disable the UDE (the paper's 'no compensation')")
     p.add_argument("--duration", type=positive_float, metavar="S", help="override the scenario duration [s]")
     p.add_argument("--out", metavar="DIR", help="output folder (default: runs/<UTC timestamp>-<label>)")

@@ -9,7 +9,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ground.config_file import ConfigError
-from ground.runconfig import PORTS_HELP, load_run_configs, parse_ports
+from ground.runconfig import DISTURB_HELP, PORTS_HELP, disturb_overrides, load_run_configs, parse_ports
 from ycable.harness.flightstack_process import FlightStackProcess
 from ycable.process import install_stop_handlers
 
@@ -26,6 +26,7 @@ def build_parser(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("--no-ude", action="store_true")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--config-dir", type=Path, default=None)
+    ap.add_argument("--disturb", action="append", metavar="KEY=VALUE", help=DISTURB_HELP)
     return ap
 
 
@@ -36,7 +37,9 @@ def run(args: argparse.Namespace) -> int:
     fmt = f"%(asctime)s.%(msecs)03d vehicle{args.instance + 1} %(levelname)s %(message)s"
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, datefmt="%H:%M:%S", format=fmt)
     try:
-        cfgs = load_run_configs(args.scenario, args.config_dir, args.duration, args.epsilon)
+        cfgs = load_run_configs(
+            args.scenario, args.config_dir, args.duration, args.epsilon, disturb_overrides(args.disturb)
+        )
         if args.ports:
             cfgs = replace(cfgs, sitl=cfgs.sitl.with_all_ports(parse_ports(args.ports, len(cfgs.sitl.all_ports()))))
     except (ConfigError, ValueError) as exc:

@@ -14,7 +14,7 @@ from ground.config_file import ConfigError
 from ground.mocap_config import load_mocap
 from ground.offboard_config import load_offboard
 from ground.px4_sim_config import load_px4_sim
-from ground.runconfig import PORTS_HELP, RunConfigs, load_run_configs, parse_ports
+from ground.runconfig import DISTURB_HELP, PORTS_HELP, RunConfigs, disturb_overrides, load_run_configs, parse_ports
 from ground.sim_estimate_config import load_sim_estimate
 from ground.sitl_config import SitlConfig
 from sim_plant.arducopter_vehicle import GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST
@@ -31,6 +31,7 @@ def build_parser(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, required=True, help="run folder for the plant's log rows and stats")
     ap.add_argument("--ports", default=None, help=PORTS_HELP)
     ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument("--disturb", action="append", metavar="KEY=VALUE", help=DISTURB_HELP)
     ap.add_argument("--realtime", action="store_true", help="pace simulated time to the wall clock")
     ap.add_argument("--speed", type=float, default=1.0, help="real-time speed factor (with --realtime)")
     ap.add_argument("--config-dir", type=Path, default=None)
@@ -91,7 +92,9 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s.%(msecs)03d plant %(levelname)s %(message)s",
                         datefmt="%H:%M:%S", stream=sys.stderr)  # fmt: skip
     try:
-        cfg = load_run_configs(args.scenario, args.config_dir, duration_s=args.duration)
+        cfg = load_run_configs(
+            args.scenario, args.config_dir, duration_s=args.duration, disturb=disturb_overrides(args.disturb)
+        )
         sitl = cfg.sitl
         if args.ports:
             sitl = sitl.with_all_ports(parse_ports(args.ports, len(sitl.all_ports())))

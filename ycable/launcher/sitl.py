@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from ground.disturbances import format_override
 from ground.runconfig import RunConfigs, load_run_configs
 from ground.sitl_config import SitlConfig
 from ycable.launcher.children import (
@@ -66,13 +67,17 @@ def run_sitl(
     speed: float = 1.0,
     free: bool = True,
     on_started: Callable[[SitlRun], None] | None = None,
+    disturb: dict[str, Any] | None = None,
 ) -> RunResult:
     """Run one SITL case to completion and return the same RunResult as the in-process harness.
 
     ``free``: move the whole run to free ports (parallel runs never collide); otherwise use the ports
     of configs/sitl.toml (PX4's 4560 + instance, 14550, 14540 + instance, ...).
     """
-    cfgs = load_run_configs(scenario, config_dir, duration_s, epsilon)
+    cfgs = load_run_configs(scenario, config_dir, duration_s, epsilon, disturb)
+    if cfgs.scenario.disturbances.link.active:
+        raise ValueError("disturbances.link: the peer link's faults are in-process only (ycable sim); in SITL the "
+                         "packets go over Zenoh")  # fmt: skip
 
     def once() -> RunResult:
         """One launch (on fresh ports when ``free``)."""
@@ -86,6 +91,8 @@ def run_sitl(
             common += ["--duration", repr(duration_s)]
         if config_dir is not None:
             common += ["--config-dir", str(config_dir)]
+        for key, value in (disturb or {}).items():
+            common += ["--disturb", format_override(key, value)]
         plant_argv = ycable_argv("plant", *common)
         stack_args: list[str] = []
         if realtime:
