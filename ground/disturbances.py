@@ -216,7 +216,14 @@ def load_disturbances(root: Table, start_altitude_m: float) -> Disturbances:
 
 
 def _load_wind(w: Table, start_altitude_m: float) -> Wind:
-    mean = w.vector("mean_ned_m_s", 3, [0.0, 0.0, 0.0])
+    if w.has("speed_m_s") or w.has("from_deg"):  # the meteorological way: so fast, from that direction
+        if w.has("mean_ned_m_s"):
+            raise w.error("speed_m_s", "give either mean_ned_m_s or speed_m_s and from_deg, not both")
+        speed = w.number("speed_m_s", ge=0, le=50)
+        frm = math.radians(w.number("from_deg", 0.0))
+        mean = (-speed * math.cos(frm), -speed * math.sin(frm), 0.0)  # from the north (0 deg): blows south
+    else:
+        mean = w.vector("mean_ned_m_s", 3, [0.0, 0.0, 0.0])
     if w.has("turbulence") and w.has("w20_m_s"):
         raise w.error("w20_m_s", "give either turbulence (a level) or w20_m_s, not both")
     if w.has("w20_m_s"):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 
+from ycable.cli.campaign import register_campaign
 from ycable.cli.common import EXIT_INTERRUPTED, EXIT_RUNTIME_ERROR, EXIT_USAGE, Register, UsageError, eprint
 from ycable.cli.keys import register_certs, register_keygen
 from ycable.cli.mocap import register_mocap_relay
@@ -21,6 +22,7 @@ from ycable.tools.inspector import register_inspect
 SUBCOMMANDS: list[Register] = [
     register_sim,
     register_sweep,
+    register_campaign,
     register_plot,
     register_sitl,
     register_plant,
