@@ -63,7 +63,7 @@ def run_on_dask(todo: list[Job], store: ResultStore, scheduler: str | None, work
     if scheduler is None:
         n = workers or os.cpu_count() or 1
         # one single-threaded process per core: a run is pure Python and numba, the GIL would serialise threads
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                                silence_logs=logging.ERROR)  # fmt: skip
         client = Client(cluster)
     else:

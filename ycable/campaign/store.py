@@ -57,8 +57,9 @@ class ResultStore:
     def _read_rows(self) -> None:
         if not self.rows_path.exists():
             return
-        lines = self.rows_path.read_text().splitlines()
-        for n, line in enumerate(lines, 1):
+        text = self.rows_path.read_text()
+        good = []
+        for n, line in enumerate(text.splitlines(), 1):
             try:
                 row = json.loads(line)
             except json.JSONDecodeError:
@@ -66,9 +67,12 @@ class ResultStore:
                 log.warning("%s:%d: a row cut short (an interrupted run): it will run again", self.rows_path, n)
                 continue
             self.rows[row["key"]] = row
-        if lines and not self.rows_path.read_text().endswith("\n"):
-            with self.rows_path.open("a") as fh:
-                fh.write("\n")
+            good.append(line)
+        clean = "".join(f"{line}\n" for line in good)
+        if clean != text:  # drop the cut row for good (written aside, then moved: never half a file)
+            tmp = self.rows_path.with_suffix(".tmp")
+            tmp.write_text(clean)
+            tmp.replace(self.rows_path)
 
     def done(self) -> set[str]:
         return set(self.rows)
