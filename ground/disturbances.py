@@ -140,6 +140,19 @@ class Disturbances:
 NONE = Disturbances()
 
 
+def check_applicable(d: Disturbances, harness: str, source: str = "scenario") -> None:
+    """Refuse, naming the key, what a harness cannot apply (never ignore a disturbance silently).
+
+    ``harness``: "sim" (everything), "sitl" (the lockstep SITL: the peer packets go over Zenoh, so no link
+    faults), "autopilot" (simulated or real autopilots behind the plant: none yet)."""
+    if harness == "autopilot" and d.active:
+        raise ConfigError(source, "disturbances", "applies to ycable sim and the lockstep SITL; not yet with "
+                          "--offboard, --px4 or --ardupilot (their plants do not apply it)")  # fmt: skip
+    if harness in ("sitl", "autopilot") and d.link.active:
+        raise ConfigError(source, "disturbances.link", "the peer link's faults are in-process only (ycable sim): "
+                          "in SITL the packets go over Zenoh")  # fmt: skip
+
+
 def parse_override(text: str) -> tuple[str, Any]:
     """``wind.mean_ned_m_s=[2,0,0]`` -> ("wind.mean_ned_m_s", [2, 0, 0]); the value is TOML."""
     key, sep, value = text.partition("=")

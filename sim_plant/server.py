@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ground.config import Gains, VehicleParams
+from ground.disturbances import check_applicable
 from ground.kinematics import rot_body_to_ned
 from ground.log_rows import PLANT_ROW
 from ground.scenario import Scenario
@@ -79,11 +80,7 @@ class PlantServer:
         self.substeps = int(round(ratio))
         self.log_every = int(round(self.exchange_hz / scenario.log_rate_hz))
         self.gt_every = max(1, int(round(self.exchange_hz / sitl.ground_truth_rate_hz)))
-        if scenario.disturbances.link.active:
-            raise ValueError(
-                f"{scenario.source}: disturbances.link: the peer link's faults are in-process only (ycable sim); "
-                "in SITL the packets go over Zenoh"
-            )
+        check_applicable(scenario.disturbances, "sitl", scenario.source)
         self.disturbed = build_plant(scenario, vehicle, gains.attitude_hz, scenario.plant_rate_hz)
         self.plant = self.disturbed.plant
         self.sel = selectors.DefaultSelector()

@@ -3,6 +3,8 @@ and a repeat bit for bit; what SITL cannot apply is refused with a clear error."
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +58,10 @@ def test_sitl_refuses_what_it_cannot_apply(tmp_path: Path, capsys: pytest.Captur
     assert "in-process only" in capsys.readouterr().err
     assert main([*argv, "--offboard", "--disturb", "wind.speed_m_s=2"]) == 2
     assert "not yet with --offboard" in capsys.readouterr().err
+    plant = subprocess.run([sys.executable, "-m", "ycable", "plant", "scenario4", "--out", str(tmp_path / "p"),
+                            "--px4-sim", "--disturb", "mismatch.vehicle_mass=1.1"], capture_output=True, text=True,
+                           timeout=120)  # fmt: skip
+    assert plant.returncode == 2 and "disturbances: applies to ycable sim" in plant.stderr
     assert main([*argv, "--disturb", "wind.speed_m_s=fast"]) == 2
     assert "--disturb wind.speed_m_s" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()

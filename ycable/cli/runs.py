@@ -8,6 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ground.disturbances import check_applicable
 from ground.runconfig import disturb_overrides
 from ground.scenario import load_scenario
 from ycable.cli.common import (
@@ -91,14 +92,8 @@ def cmd_sitl(args: argparse.Namespace) -> int:
             raise ValueError("--autopilot needs --offboard")
         if args.offboard and (args.realtime or args.no_ude or args.epsilon is not None):
             raise ValueError("--offboard is real time with the configured gains: no --realtime, --no-ude, --epsilon")
-        if setup.scenario.disturbances.active and (args.offboard or real_autopilot):
-            raise ValueError(
-                "[disturbances] / --disturb apply to the lockstep SITL and to ycable sim; not yet with --offboard, "
-                "--px4 or --ardupilot"
-            )
-        if setup.scenario.disturbances.link.active:
-            raise ValueError("disturbances.link: the peer link's faults are in-process only (ycable sim); in SITL "
-                             "the packets go over Zenoh")  # fmt: skip
+        harness = "autopilot" if args.offboard or real_autopilot else "sitl"
+        check_applicable(setup.scenario.disturbances, harness, setup.scenario.source)
     if args.ardupilot is not None or args.ardupilot_only:
         return _sitl_ardupilot(args, setup)
     if args.px4 is not None or args.px4_only:

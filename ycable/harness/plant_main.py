@@ -11,6 +11,7 @@ from typing import Any
 
 from ground.ardupilot_sim_config import load_ardupilot_sim
 from ground.config_file import ConfigError
+from ground.disturbances import check_applicable
 from ground.mocap_config import load_mocap
 from ground.offboard_config import load_offboard
 from ground.px4_sim_config import load_px4_sim
@@ -100,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
             sitl = sitl.with_all_ports(parse_ports(args.ports, len(sitl.all_ports())))
         if not args.speed > 0:
             raise ValueError("--speed must be > 0")
+        behind_autopilots = args.vehicle_mode or args.px4_sim or args.ardupilot_sim is not None
+        check_applicable(cfg.scenario.disturbances, "autopilot" if behind_autopilots else "sitl", cfg.scenario.source)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from ground.disturbances import format_override
+from ground.disturbances import check_applicable, format_override
 from ground.runconfig import RunConfigs, load_run_configs
 from ground.sitl_config import SitlConfig
 from ycable.launcher.children import (
@@ -75,9 +75,7 @@ def run_sitl(
     of configs/sitl.toml (PX4's 4560 + instance, 14550, 14540 + instance, ...).
     """
     cfgs = load_run_configs(scenario, config_dir, duration_s, epsilon, disturb)
-    if cfgs.scenario.disturbances.link.active:
-        raise ValueError("disturbances.link: the peer link's faults are in-process only (ycable sim); in SITL the "
-                         "packets go over Zenoh")  # fmt: skip
+    check_applicable(cfgs.scenario.disturbances, "sitl", cfgs.scenario.source)
 
     def once() -> RunResult:
         """One launch (on fresh ports when ``free``)."""
