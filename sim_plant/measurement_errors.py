@@ -20,16 +20,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from ground.disturbances import MeasurementErrors as Spec
 
 STATE_ROW = 12
 POS, VEL, ATT, RATE = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
 BLOCK_TICKS = 4096
-
-
-def wrap_pi(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
 
 
 class MeasurementErrors:
@@ -53,6 +50,7 @@ class MeasurementErrors:
         self._k0 = -BLOCK_TICKS
         self.k = -1
         self.out = np.zeros(STATE_ROW)
+        self._zero = np.zeros(STATE_ROW)
 
     def apply(self, k: int, truth: np.ndarray) -> np.ndarray:
         """Tick k's estimate from its true row (a view; ticks in order, a repeated tick returns the same)."""
@@ -61,18 +59,26 @@ class MeasurementErrors:
         if k != self.k + 1:
             raise RuntimeError(f"measurement asked for tick {k} after tick {self.k}: ticks come in order")
         self.k = k
-        d = self.delay
         if k == 0:
             self.history[:] = truth  # before tick d the estimate shows tick 0
-        self.history[k % (d + 1)] = truth
+        if k > 0 and k >= self._k0 + BLOCK_TICKS:
+            self._k0 = k
+            self.rng.standard_normal(out=self._draws)
+        estimate(self.history, k, truth, self.bias, self.noise, self.a, self.b, self.sigma,
+                 self._draws[k - self._k0] if k > 0 else self._zero, self.out)  # fmt: skip
+        return self.out
+
+
+@njit(cache=True)
+def estimate(history: np.ndarray, k: int, truth: np.ndarray, bias: np.ndarray, noise: np.ndarray, a: float,
+             b: float, sigma: np.ndarray, draw: np.ndarray, out: np.ndarray) -> None:  # fmt: skip
+    """One tick: keep the true row, advance the noise (not at tick 0: it starts stationary), and write the
+    estimate = the row of d ticks ago + bias + noise, its yaw wrapped (compiled: two calls per tick)."""
+    depth = history.shape[0]
+    history[k % depth, :] = truth
+    old = (k - (depth - 1)) % depth  # before tick d this slot still holds tick 0
+    for j in range(STATE_ROW):
         if k > 0:
-            if k >= self._k0 + BLOCK_TICKS:
-                self._k0 = k
-                self.rng.standard_normal(out=self._draws)
-            self.noise *= self.a
-            self.noise += self.b * self.sigma * self._draws[k - self._k0]
-        out = self.out
-        np.add(self.history[(k - d) % (d + 1)], self.bias, out=out)  # before tick d: slot still holds tick 0
-        out += self.noise
-        out[8] = wrap_pi(out[8])
-        return out
+            noise[j] = a * noise[j] + b * sigma[j] * draw[j]
+        out[j] = history[old, j] + bias[j] + noise[j]
+    out[8] = math.atan2(math.sin(out[8]), math.cos(out[8]))
