@@ -4,12 +4,14 @@ campaign through a scheduler and two worker processes started as on a cluster.
 Usage: .venv/bin/python bench/campaign_throughput.py [--campaign wind] [--seeds 20] [--workers 2]
 
 Prints:
-- one run's real-time factor (in-process, the campaign's first job, after a warm-up run);
-- the campaign on a local Dask cluster (``--workers`` processes): its aggregate real-time factor
-  (simulated seconds of all runs / wall seconds), with and without the cluster's start-up, and the ratio
-  to the single run's; each worker's memory (RSS) at the end;
+- one run's real-time factor: the campaign's runs one after the other in this process (simulated seconds
+  of all runs / wall seconds: the runs' costs differ, so the campaign's own mix is the fair single-run
+  figure), and the first job alone for reference;
+- the campaign on a local Dask cluster (``--workers`` processes): its aggregate real-time factor, with and
+  without the cluster's start-up, and the ratio to one run's; each worker's memory (RSS) at the end;
+  whether its table is the one-process table bit for bit;
 - the same campaign through ``dask scheduler`` + two ``dask worker`` processes: its wall time, and
-  whether its table is the local cluster's bit for bit (and the in-process table's, with --check).
+  whether its table is the local cluster's bit for bit.
 Run it on a quiet machine: the figures are wall-clock figures.
 """
 
@@ -43,7 +45,6 @@ def main() -> None:
     ap.add_argument("--campaign", default="wind")
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--check", action="store_true", help="also run it in-process and compare the tables")
     args = ap.parse_args()
     c = replace(load_campaign(args.campaign), seeds=args.seeds)
     jobs = make_jobs(c)
@@ -54,14 +55,24 @@ def main() -> None:
 
     run_job(jobs[0])  # numba's cache loaded, the first-call costs paid
     walls = [run_job(jobs[0])[1] for _ in range(3)]
-    single = jobs[0].scenario.duration_s / min(walls)
-    print(f"one run (in-process, best of 3): {min(walls):.3f} s wall, real-time factor {single:.1f}x")
+    print(f"the first job alone (best of 3): {min(walls):.3f} s wall, real-time factor "
+          f"{jobs[0].scenario.duration_s / min(walls):.1f}x")  # fmt: skip
 
     tmp = Path(tempfile.mkdtemp(prefix="ycable-campaign-bench-"))
+    # one run's real-time factor, over the campaign's own runs (their costs differ: turbulence, faults):
+    # every run in this process, one after the other
+    one = ResultStore(tmp / "one", c)
     t0 = time.perf_counter()
-    local = ResultStore(tmp / "local", c)
+    run_in_process(jobs, one, progress=False)
+    t_one = time.perf_counter() - t0
+    one.write_table(keys)
+    single = sim_s / t_one
+    print(f"one process, one run after the other: {t_one:.1f} s wall, real-time factor {single:.1f}x")
+
     from dask.distributed import Client, LocalCluster
 
+    t0 = time.perf_counter()
+    local = ResultStore(tmp / "local", c)
     cluster = LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                            silence_logs=logging.ERROR)  # fmt: skip
     t1 = time.perf_counter()
@@ -75,6 +86,9 @@ def main() -> None:
     print(f"  aggregate real-time factor {agg:.1f}x = {agg / single:.2f} x one run's "
           f"(with the start-up: {agg_all:.1f}x = {agg_all / single:.2f} x)")  # fmt: skip
     print("  worker memory (RSS): " + ", ".join(f"{m:.0f} MiB" for m in stats.worker_rss_mb))
+    same1 = all((tmp / "local" / f).read_bytes() == (tmp / "one" / f).read_bytes()
+                for f in ("table.csv", "table.parquet"))  # fmt: skip
+    print(f"  table identical to the one-process table: {same1}")
 
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
@@ -103,13 +117,6 @@ def main() -> None:
                for f in ("table.csv", "table.parquet"))  # fmt: skip
     print(f"scheduler + 2 worker processes: {rstats.workers} workers, {t4 - t3:.1f} s wall, aggregate "
           f"{sim_s / (t4 - t3):.1f}x; table identical to the local cluster's: {same}")  # fmt: skip
-    if args.check:
-        one = ResultStore(tmp / "one", c)
-        run_in_process(jobs, one, progress=False)
-        one.write_table(keys)
-        same1 = all((tmp / "local" / f).read_bytes() == (tmp / "one" / f).read_bytes()
-                    for f in ("table.csv", "table.parquet"))  # fmt: skip
-        print(f"in-process table identical to the local cluster's: {same1}")
     print(f"tables in {tmp}")
 
 

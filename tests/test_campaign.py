@@ -212,3 +212,23 @@ def test_a_scheduler_and_two_worker_processes_give_the_same_table(
     assert (tmp_path / "cluster" / "table.csv").read_bytes() == (tmp_path / "local" / "table.csv").read_bytes()
     assert math.isfinite(sum(float(r["steady_position_error_max_m"]) for r in
                              pq.read_table(tmp_path / "cluster" / "table.parquet").to_pylist()))  # fmt: skip
+
+
+def test_the_report_counts_the_ordering_seed_by_seed_and_finds_the_first_failure(tmp_path: Path) -> None:
+    """A made-up table of 3 seeds x 2 epsilons: seed 2 breaks the ordering; the 5 cm line is first passed at
+    x = 2 (eps=2), never at eps=1."""
+    import pyarrow as pa
+
+    from ycable.tools.campaign_report import Table, ordering_table, tolerance_table
+
+    err = {("eps=1", 0): 0.01, ("eps=1", 1): 0.02, ("eps=1", 2): 0.04,
+           ("eps=2", 0): 0.02, ("eps=2", 1): 0.06, ("eps=2", 2): 0.03}  # fmt: skip
+    rows = [{"key": f"{c}|seed={s}", "case": c, "seed": s, "epsilon": float(c[4:]), "outcome": "ok",
+             "steady_formation_size_error_max_m": e, "steady_position_error_max_m": e / 2,
+             "formation_size_error_max_m": e, "draw.x": float(s + 1)} for (c, s), e in err.items()]  # fmt: skip
+    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "table.parquet")
+    t = Table(tmp_path / "table.parquet")
+    assert "1<2: 2/3; all at once: 2/3" in ordering_table(t).splitlines()[0]
+    tol = tolerance_table(t, "draw.x", ("steady_formation_size_error_max_m",)).splitlines()
+    assert "beyond 3" in tol[1] and "0/3" in tol[1]
+    assert tol[2].split()[1] == "2" and "seed 1" in tol[2] and "1/3" in tol[2]

@@ -98,11 +98,11 @@ def ordering_table(t: Table) -> str:
     return "\n".join(lines)
 
 
-def tolerance_table(t: Table, x_name: str) -> str:
-    """Per case: the smallest x of a failed run (error > 5 cm, slack, diverged, fault): every run with a
-    smaller x stayed within, so it is what the case tolerates; and how many runs failed in all."""
+def tolerance_table(t: Table, x_name: str, errors: tuple[str, ...]) -> str:
+    """Per case: the smallest x of a failed run (one of ``errors`` > 5 cm, slack, diverged, fault): every run
+    with a smaller x stayed within, so it is what the case tolerates; and how many runs failed in all."""
     x = t.num(x_name)
-    errs = [t.num(e) for e in ERRORS]
+    errs = [t.num(e) for e in errors]
     bad = t.outcome != "ok"
     for v in errs:
         bad |= ~(v <= THRESHOLD_M)
@@ -114,7 +114,9 @@ def tolerance_table(t: Table, x_name: str) -> str:
             lines.append(f"{c:>9}  beyond {np.nanmax(x[m]):.3g}, the largest drawn{'':>22}0/{int(m.sum())}")
             continue
         j = int(np.argmin(np.where(m & bad, x, np.inf)))
-        what = t.outcome[j] if t.outcome[j] != "ok" else ("L err" if not errs[0][j] <= THRESHOLD_M else "pos err")
+        what = t.outcome[j]
+        if what == "ok":
+            what = next(SHORT[e] for e, v in zip(errors, errs, strict=True) if not v[j] <= THRESHOLD_M)
         lines.append(f"{c:>9}  {x[j]:.3g} ({what}, seed {t.seed[j]}){'':>30}{n_bad}/{int(m.sum())}")
     return "\n".join(lines)
 
@@ -153,9 +155,10 @@ def main(argv: list[str] | None = None) -> int:
     print("\nTheorem 1's ordering, seed by seed (error grows with epsilon):")
     print(ordering_table(t))
     for x in args.x:
-        print(f"\ntolerance (steady error <= {THRESHOLD_M * 100:g} cm, no slack) against {x}:")
-        print(tolerance_table(t, x))
-        for e in ERRORS:
+        for errors, what in ((ERRORS, "steady errors"), (SHOWN, "steady errors and the whole run's L error")):
+            print(f"\ntolerance ({what} <= {THRESHOLD_M * 100:g} cm, no slack) against {x}:")
+            print(tolerance_table(t, x, errors))
+        for e in SHOWN:
             print()
             print(bins_table(t, x, args.bins, e))
     return 0
