@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from ground.config_file import CONFIG_DIR, ConfigError, Table, read_toml
+from ground.config_file import CONFIG_DIR, Table, read_toml, resolve_named
 
 CAMPAIGN_DIR = CONFIG_DIR / "campaigns"
 DISTRIBUTIONS = ("uniform", "loguniform", "normal", "choice")
@@ -111,14 +111,8 @@ class Campaign:
 
 
 def resolve_campaign_path(name_or_path: str) -> Path:
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.is_file():
-        return p
-    candidate = CAMPAIGN_DIR / f"{name_or_path}.toml"
-    if not candidate.exists():
-        known = ", ".join(sorted(f.stem for f in CAMPAIGN_DIR.glob("*.toml")))
-        raise ConfigError(candidate, "-", f"no such campaign (known: {known})")
-    return candidate
+    """``wind`` names a file in configs/campaigns; anything else is a path."""
+    return resolve_named(name_or_path, CAMPAIGN_DIR, "campaign")
 
 
 def _flatten(t: Table, prefix: str = "") -> list[tuple[str, Any]]:

@@ -166,6 +166,20 @@ class Table:
             raise self.error(unknown[0], "unknown key")
 
 
+def resolve_named(name_or_path: str, folder: Path, what: str) -> Path:
+    """``name`` names ``folder/name.toml`` (a scenario, a campaign); a ``.toml`` or an existing file is a path.
+
+    An unknown name is a ConfigError listing the known ones."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.is_file():
+        return p
+    candidate = folder / f"{name_or_path}.toml"
+    if not candidate.exists():
+        known = ", ".join(sorted(f.stem for f in folder.glob("*.toml")))
+        raise ConfigError(candidate, "-", f"no such {what} (known: {known})")
+    return candidate
+
+
 def read_toml(path: Path) -> dict[str, Any]:
     """The file's top-level table; a missing, unreadable or malformed file is a ConfigError naming it."""
     try:

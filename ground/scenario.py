@@ -7,7 +7,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from ground.config_file import CONFIG_DIR, ConfigError, Table, read_toml
+from ground.config_file import CONFIG_DIR, ConfigError, Table, read_toml, resolve_named
 from ground.disturbances import NONE, Disturbances, load_disturbances, merge_overrides
 from ground.reference import CHANNELS, KINDS, ReferenceSpec, Segment
 
@@ -45,14 +45,7 @@ class Scenario:
 
 def resolve_scenario_path(name_or_path: str) -> Path:
     """``scenario1`` names a file in configs/scenarios; anything else is a path."""
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.is_file():
-        return p
-    candidate = SCENARIO_DIR / f"{name_or_path}.toml"
-    if not candidate.exists():
-        known = ", ".join(sorted(f.stem for f in SCENARIO_DIR.glob("*.toml")))
-        raise ConfigError(candidate, "-", f"no such scenario (known: {known})")
-    return candidate
+    return resolve_named(name_or_path, SCENARIO_DIR, "scenario")
 
 
 def load_scenario(name_or_path: str, disturb: dict[str, Any] | None = None) -> Scenario:
