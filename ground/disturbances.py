@@ -59,8 +59,29 @@ class Wind:
 
 
 @dataclass(frozen=True)
+class VehicleFactors:
+    """One vehicle's own factors (``[disturbances.mismatch.vehicle1]``, ``.vehicle2``), on top of the common ones."""
+
+    vehicle_mass: float = 1.0
+    inertia: float = 1.0
+    thrust_coeff: float = 1.0
+    torque_coeff: float = 1.0
+    drag: float = 1.0
+
+    @property
+    def active(self) -> bool:
+        return any(v != 1.0 for v in self.__dict__.values())
+
+
+PER_VEHICLE = tuple(VehicleFactors.__dataclass_fields__)
+
+
+@dataclass(frozen=True)
 class Mismatch:
-    """The plant's true values as factors of vehicle.toml's (what the controllers are told)."""
+    """The plant's true values as factors of vehicle.toml's (what the controllers are told).
+
+    The vehicle factors apply to both vehicles; ``vehicle1`` / ``vehicle2`` multiply one vehicle's on top
+    (two vehicles built alike but not the same)."""
 
     payload_mass: float = 1.0
     lower_cable: float = 1.0
@@ -71,10 +92,13 @@ class Mismatch:
     torque_coeff: float = 1.0
     drag: float = 1.0  # the vehicles' drag coefficient
     payload_drag: float = 1.0
+    vehicle1: VehicleFactors = field(default_factory=VehicleFactors)
+    vehicle2: VehicleFactors = field(default_factory=VehicleFactors)
 
     @property
     def active(self) -> bool:
-        return any(v != 1.0 for v in self.__dict__.values())
+        common = (v for k, v in self.__dict__.items() if k not in ("vehicle1", "vehicle2"))
+        return any(v != 1.0 for v in common) or self.vehicle1.active or self.vehicle2.active
 
 
 @dataclass(frozen=True)
@@ -268,10 +292,20 @@ def _load_wind(w: Table, start_altitude_m: float) -> Wind:
     return Wind(mean, w20, altitude, airspeed, tuple(gusts))  # type: ignore[arg-type]
 
 
+def _factors(t: Table, names: tuple[str, ...]) -> dict[str, float]:
+    return {name: t.number(name, 1.0, gt=0.05, lt=20) for name in names}
+
+
 def _load_mismatch(m: Table) -> Mismatch:
-    values = {name: m.number(name, 1.0, gt=0.05, lt=20) for name in Mismatch.__dataclass_fields__}
+    common = tuple(n for n in Mismatch.__dataclass_fields__ if n not in ("vehicle1", "vehicle2"))
+    own = {}
+    for name in ("vehicle1", "vehicle2"):
+        t = m.table(name, required=False)
+        own[name] = VehicleFactors(**_factors(t, PER_VEHICLE))
+        t.done()
+    out = Mismatch(**_factors(m, common), **own)
     m.done()
-    return Mismatch(**values)
+    return out
 
 
 def _load_measurement(m: Table) -> MeasurementErrors:

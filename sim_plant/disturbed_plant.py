@@ -13,7 +13,7 @@ from ground.config import VehicleParams
 from ground.disturbances import whole_ticks
 from ground.scenario import Scenario
 from sim_plant.measurement_errors import STATE_ROW, MeasurementErrors
-from sim_plant.mismatch import true_vehicle
+from sim_plant.mismatch import true_vehicles
 from sim_plant.plant import Plant
 from sim_plant.wind import WindField
 
@@ -53,13 +53,15 @@ def build_plant(scenario: Scenario, vehicle: VehicleParams, attitude_hz: float, 
     m = d.measurement
     delay = whole_ticks(m.delay_s, attitude_hz, src, "measurement.delay_s")
     act_delay = whole_ticks(m.actuation_delay_s, attitude_hz, src, "measurement.actuation_delay_s")
+    truth1, truth2 = true_vehicles(vehicle, d.mismatch)
     plant = Plant(
-        true_vehicle(vehicle, d.mismatch),
+        truth1,
         scenario.pos1_ned_m,
         scenario.pos2_ned_m,
         plant_hz,
         wind=wind,
         actuation_delay_ticks=act_delay,
+        vehicle2=truth2,
     )
     meas = None
     if m.noisy or delay > 0:

@@ -42,7 +42,20 @@ P_KDRAG, P_G = 8, 9
 P_ARM, P_KF, P_KM, P_WMAX, P_TAU_M = 10, 11, 12, 13, 14
 P_IDEAL, P_RELEASED, P_FIX_QUADS, P_KDRAG_P = 15, 16, 17, 18
 P_WIND = 19  # 19..21: the air's velocity, NED [m/s] (drag acts on the velocity relative to it)
-PARAM_SIZE = 22
+# P_MQ, P_JX..P_JZ, P_KDRAG, P_KF, P_KM are vehicle 1's; vehicle 2's own values (a mismatch may make the two
+# vehicles differ) follow at P_V2 + these offsets
+P_V2 = 22
+V_MQ, V_JX, V_JY, V_JZ, V_KDRAG, V_KF, V_KM = 0, 1, 2, 3, 4, 5, 6
+PARAM_SIZE = 29
+VEHICLE_PARAMS = (
+    (P_MQ, V_MQ),
+    (P_JX, V_JX),
+    (P_JY, V_JY),
+    (P_JZ, V_JZ),
+    (P_KDRAG, V_KDRAG),
+    (P_KF, V_KF),
+    (P_KM, V_KM),
+)
 
 # --- per-evaluation diagnostics written by the derivative ----------------------------------
 D_TENSION = 0  # T_p [N], positive when taut
@@ -64,6 +77,12 @@ STATUS_PAYLOAD_AT_KNOT = 5  # r = c + l cos(beta) = 0: the payload on the line A
 # A geometry this close to a singularity is outside the model's domain (relative to the lengths
 # involved); the kernels stop there instead of dividing by a vanishing quantity.
 GEOMETRY_EPS = 1e-6
+
+
+@njit(cache=True)
+def vehicle_param(prm: np.ndarray, i: int, p1: int, v2: int) -> float:
+    """Vehicle i's (0 or 1) value of a per-vehicle parameter: vehicle 1's at p1, vehicle 2's at P_V2 + v2."""
+    return prm[p1] if i == 0 else prm[P_V2 + v2]
 
 
 @njit(cache=True)
@@ -230,10 +249,9 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
     payload carries no force, so a geometry the model cannot describe only makes the (notional)
     payload position and velocity NaN; the status is then STATUS_OK.
     """
-    mq = prm[P_MQ]
     mp = prm[P_MP]
     g = prm[P_G]
-    kdrag = prm[P_KDRAG]
+    mqs = np.empty(2)
     released = prm[P_RELEASED] > 0.5
     fix_bits = int(prm[P_FIX_QUADS] + 0.5)  # bit i: vehicle i held still (a launch stand)
     R = np.empty((2, 3, 3))
@@ -243,10 +261,13 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
     thrust = np.empty(4)
     for i in range(2):
         o = QUAD_STRIDE * i
+        mq = vehicle_param(prm, i, P_MQ, V_MQ)
+        mqs[i] = mq
+        kdrag = vehicle_param(prm, i, P_KDRAG, V_KDRAG)
         rot_body_to_ned(y[o + EUL], y[o + EUL + 1], y[o + EUL + 2], R[i])
         for k in range(3):
             V_ned[i, k] = R[i, k, 0] * y[o + VEL_B] + R[i, k, 1] * y[o + VEL_B + 1] + R[i, k, 2] * y[o + VEL_B + 2]
-        rotor_thrusts(y[o + ROTOR : o + ROTOR + 4], prm[P_KF], thrust)
+        rotor_thrusts(y[o + ROTOR : o + ROTOR + 4], vehicle_param(prm, i, P_KF, V_KF), thrust)
         F = thrust[0] + thrust[1] + thrust[2] + thrust[3]
         ax = V_ned[i, 0] - prm[P_WIND]
         ay = V_ned[i, 1] - prm[P_WIND + 1]
@@ -273,7 +294,7 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
     if released:
         for i in range(2):
             for k in range(3):
-                acc[i, k] = 0.0 if (fix_bits >> i) & 1 else Fapp[i, k] / mq
+                acc[i, k] = 0.0 if (fix_bits >> i) & 1 else Fapp[i, k] / mqs[i]
         dy[PAYLOAD : PAYLOAD + 4] = 0.0
     else:
         rel_p = np.empty(3)  # the payload's velocity relative to the air
@@ -287,8 +308,8 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
         for k in range(3):  # g_i = JP_i^T n_c: cable force direction on vehicle i per newton of T_p
             g1[k] = pk[15 + k] * pk[6] + pk[18 + k] * pk[7] + pk[21 + k] * pk[8]
             g2[k] = pk[24 + k] * pk[6] + pk[27 + k] * pk[7] + pk[30 + k] * pk[8]
-        r0 = 0.0 if fix_bits & 1 else mp / mq  # a held vehicle does not move with the cable's pull
-        r1 = 0.0 if fix_bits & 2 else mp / mq
+        r0 = 0.0 if fix_bits & 1 else mp / mqs[0]  # a held vehicle does not move with the cable's pull
+        r1 = 0.0 if fix_bits & 2 else mp / mqs[1]
         for k in range(3):
             # b = G + F_Dp - m_p h - (m_p/m_q) sum_i JP_i F_i ; w = n_c + (m_p/m_q) sum_i JP_i g_i
             jf = 0.0
@@ -318,14 +339,18 @@ def derivative(y: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, dy: np.ndarray
             cable[0, k] = -Tp * g1[k]
             cable[1, k] = -Tp * g2[k]
             for i in range(2):
-                acc[i, k] = 0.0 if (fix_bits >> i) & 1 else (Fapp[i, k] + cable[i, k]) / mq
+                acc[i, k] = 0.0 if (fix_bits >> i) & 1 else (Fapp[i, k] + cable[i, k]) / mqs[i]
 
-    Jx, Jy, Jz, Jr = prm[P_JX], prm[P_JY], prm[P_JZ], prm[P_JR]
+    Jr = prm[P_JR]
     arm = prm[P_ARM]
-    kf, km = prm[P_KF], prm[P_KM]
     ideal = prm[P_IDEAL] > 0.5
     for i in range(2):
         o = QUAD_STRIDE * i
+        Jx = vehicle_param(prm, i, P_JX, V_JX)
+        Jy = vehicle_param(prm, i, P_JY, V_JY)
+        Jz = vehicle_param(prm, i, P_JZ, V_JZ)
+        kf = vehicle_param(prm, i, P_KF, V_KF)
+        km = vehicle_param(prm, i, P_KM, V_KM)
         u, v, wv = y[o + VEL_B], y[o + VEL_B + 1], y[o + VEL_B + 2]
         p, q, rr = y[o + OMEGA_B], y[o + OMEGA_B + 1], y[o + OMEGA_B + 2]
         phi, theta = y[o + EUL], y[o + EUL + 1]
@@ -473,7 +498,7 @@ def commands_to_speeds(commands: np.ndarray, w_cmd: np.ndarray, i: int, w_max: f
 
 
 @njit(cache=True)
-def truth_row(y: np.ndarray, diag: np.ndarray, mq: float, out: np.ndarray) -> None:
+def truth_row(y: np.ndarray, diag: np.ndarray, prm: np.ndarray, out: np.ndarray) -> None:
     """Ground truth for logging: pos1, pos2, euler1, euler2, vel1, vel2 (NED), alpha, beta, T_p,
     payload position, L, and each vehicle's true translational disturbance (cable + drag)/m_q."""
     scratch = np.empty((3, 3))
@@ -484,8 +509,8 @@ def truth_row(y: np.ndarray, diag: np.ndarray, mq: float, out: np.ndarray) -> No
     out[20] = diag[D_TENSION]
     for k in range(3):
         out[21 + k] = diag[D_PAYLOAD_POS + k]
-        out[27 + k] = (diag[D_CABLE1 + k] + diag[D_DRAG1 + k]) / mq
-        out[30 + k] = (diag[D_CABLE2 + k] + diag[D_DRAG2 + k]) / mq
+        out[27 + k] = (diag[D_CABLE1 + k] + diag[D_DRAG1 + k]) / prm[P_MQ]
+        out[30 + k] = (diag[D_CABLE2 + k] + diag[D_DRAG2 + k]) / prm[P_V2 + V_MQ]
     out[24] = math.sqrt(
         (y[0] - y[QUAD_STRIDE]) ** 2 + (y[1] - y[QUAD_STRIDE + 1]) ** 2 + (y[2] - y[QUAD_STRIDE + 2]) ** 2
     )

@@ -42,8 +42,11 @@ class PlantFault(RuntimeError):
         super().__init__(f"plant fault at t = {t_s:.3f} s: {reason}")
 
 
-def param_vector(vp: VehicleParams, fix_quads: bool = False) -> np.ndarray:
-    """Pack the typed parameters into the flat vector the compiled kernels read."""
+def param_vector(vp: VehicleParams, fix_quads: bool = False, vp2: VehicleParams | None = None) -> np.ndarray:
+    """Pack the typed parameters into the flat vector the compiled kernels read.
+
+    ``vp2``: vehicle 2's own mass, inertia, drag and rotor constants (default: ``vp``'s); the payload, the
+    cables, gravity and the rest of the rotor model are ``vp``'s."""
     prm = np.zeros(dyn.PARAM_SIZE)
     prm[dyn.P_MQ] = vp.mass_kg
     prm[dyn.P_MP] = vp.payload_mass_kg
@@ -62,6 +65,10 @@ def param_vector(vp: VehicleParams, fix_quads: bool = False) -> np.ndarray:
     prm[dyn.P_TAU_M] = r.time_constant_s
     prm[dyn.P_IDEAL] = 1.0 if r.ideal else 0.0
     prm[dyn.P_FIX_QUADS] = float(FIX_BOTH) if fix_quads else 0.0
+    v2 = vp if vp2 is None else vp2
+    own = (v2.mass_kg, *v2.inertia_kg_m2, v2.drag_coeff_kg_m, v2.rotor.thrust_coeff, v2.rotor.torque_coeff)
+    for (_, off), value in zip(dyn.VEHICLE_PARAMS, own, strict=True):
+        prm[dyn.P_V2 + off] = value
     return prm
 
 
@@ -77,14 +84,17 @@ class Plant:
         fix_quads: bool = False,
         wind: WindField | None = None,
         actuation_delay_ticks: int = 0,
+        vehicle2: VehicleParams | None = None,
     ) -> None:
         """``wind``: the air's velocity, one sample per ``step`` call (a tick); ``actuation_delay_ticks``: the
-        motor commands of a tick reach the rotors that many ``step`` calls later (the first ticks: hover)."""
+        motor commands of a tick reach the rotors that many ``step`` calls later (the first ticks: hover);
+        ``vehicle2``: vehicle 2's own mass, inertia, drag and rotor constants (default: ``vehicle``'s)."""
         self.vehicle = vehicle
+        self.vehicles = (vehicle, vehicle if vehicle2 is None else vehicle2)
         self.wind = wind
         self.ticks = 0  # step() calls: the tick the wind and the actuation delay count in
         self.dt_s = 1.0 / rate_hz
-        self.prm = param_vector(vehicle, fix_quads)
+        self.prm = param_vector(vehicle, fix_quads, vehicle2)
         self.y = np.zeros(dyn.STATE_SIZE)
         self.diag = np.zeros(dyn.DIAG_SIZE)
         self.w_cmd = np.zeros(8)
@@ -99,18 +109,19 @@ class Plant:
         self.stand_left_s: list[float | None] = [None, None]  # when each vehicle left its launch stand
         self.y[0:3] = pos1_ned_m
         self.y[dyn.QUAD_STRIDE : dyn.QUAD_STRIDE + 3] = pos2_ned_m
-        hover_w = math.sqrt(
-            (vehicle.mass_kg + 0.5 * vehicle.payload_mass_kg) * vehicle.gravity_m_s2 / (4 * vehicle.rotor.thrust_coeff)
-        )
-        for i in range(2):
+        for i, v in enumerate(self.vehicles):
+            hover_w = math.sqrt(
+                (v.mass_kg + 0.5 * vehicle.payload_mass_kg) * vehicle.gravity_m_s2 / (4 * v.rotor.thrust_coeff)
+            )
             o = dyn.QUAD_STRIDE * i + dyn.ROTOR
             self.y[o : o + 4] = hover_w
             self.w_cmd[4 * i : 4 * i + 4] = hover_w
+            if i == 0:
+                self.hover_command = hover_w / vehicle.rotor.max_speed_rad_s  # vehicle 1's
         self._cmd_ring = np.tile(self.w_cmd, (actuation_delay_ticks + 1, 1))  # rotor-speed commands of the last ticks
         self._w_applied = self.w_cmd.copy()
         self._scratch = np.zeros((3, 3))
         self._rot = np.zeros((3, 3))
-        self.hover_command = hover_w / vehicle.rotor.max_speed_rad_s
         status = self._refresh()
         if status != dyn.STATUS_OK:
             raise ValueError(f"the initial positions {pos1_ned_m}, {pos2_ned_m} are outside the model's domain: "
@@ -160,13 +171,13 @@ class Plant:
         weight plus the cable's pull down on it (a stand pushes and never pulls, as the ground would)."""
         rot_body_to_ned(*self.euler(i), self._rot)
         up = self.rotor_thrust_n(i) * self._rot[2, 2]  # the thrust is along -z_B: its upward part
-        return up > self.vehicle.mass_kg * self.vehicle.gravity_m_s2 + float(self.cable_force_ned(i)[2])
+        return up > self.vehicles[i].mass_kg * self.vehicle.gravity_m_s2 + float(self.cable_force_ned(i)[2])
 
     def rotor_thrust_n(self, i: int) -> float:
         """Vehicle i's total rotor thrust now [N] (k_f w^2 summed over its rotors)."""
         o = dyn.QUAD_STRIDE * i + dyn.ROTOR
         w = self.y[o : o + 4]
-        return float(self.vehicle.rotor.thrust_coeff * np.dot(w, w))
+        return float(self.vehicles[i].rotor.thrust_coeff * np.dot(w, w))
 
     def run_stats(self) -> dict[str, object]:
         """The cable's and the physics' figures every plant server reports (JSON-ready)."""
@@ -246,7 +257,7 @@ class Plant:
 
     def truth_row(self, out: np.ndarray) -> None:
         """Fill ``out`` (TRUTH_SIZE) with the logged ground truth (see dynamics.truth_row)."""
-        dyn.truth_row(self.y, self.diag, self.vehicle.mass_kg, out)
+        dyn.truth_row(self.y, self.diag, self.prm, out)
 
     def log_row(self, out: np.ndarray) -> None:
         """One plant row of :mod:`ground.log_rows`: time, ground truth, slack flag."""

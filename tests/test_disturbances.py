@@ -222,6 +222,41 @@ def test_the_mismatch_is_applied_to_the_plant_and_not_to_the_controllers() -> No
         assert fs.vehicle is VEHICLE
 
 
+def test_each_vehicle_can_have_its_own_mass_inertia_drag_and_rotor_constants() -> None:
+    sc = load_scenario("scenario4", {"mismatch.vehicle_mass": 1.1, "mismatch.vehicle2.vehicle_mass": 1.5,
+                                     "mismatch.vehicle1.thrust_coeff": 0.9, "mismatch.vehicle2.inertia": 2.0,
+                                     "mismatch.vehicle2.drag": 3.0, "mismatch.vehicle1.torque_coeff": 1.2})  # fmt: skip
+    plant = Simulation(sc.with_duration(0.1), VEHICLE, GAINS).plant
+    v1, v2 = plant.vehicles
+    assert v1.mass_kg == pytest.approx(1.1 * VEHICLE.mass_kg) and v2.mass_kg == pytest.approx(1.65 * VEHICLE.mass_kg)
+    assert v1.rotor.thrust_coeff == pytest.approx(0.9 * VEHICLE.rotor.thrust_coeff)
+    assert v2.rotor.thrust_coeff == VEHICLE.rotor.thrust_coeff
+    assert v1.rotor.torque_coeff == pytest.approx(1.2 * VEHICLE.rotor.torque_coeff)
+    assert v2.inertia_kg_m2 == pytest.approx(tuple(2 * j for j in VEHICLE.inertia_kg_m2))
+    assert v1.inertia_kg_m2 == VEHICLE.inertia_kg_m2
+    prm = plant.prm
+    assert (prm[dyn.P_MQ], prm[dyn.P_V2 + dyn.V_MQ]) == (v1.mass_kg, v2.mass_kg)
+    assert (prm[dyn.P_KF], prm[dyn.P_V2 + dyn.V_KF]) == (v1.rotor.thrust_coeff, v2.rotor.thrust_coeff)
+    assert prm[dyn.P_V2 + dyn.V_KDRAG] == pytest.approx(3 * prm[dyn.P_KDRAG])
+    assert prm[dyn.P_V2 + dyn.V_JX] == 2 * prm[dyn.P_JX]
+
+
+def test_the_kernel_flies_each_vehicle_on_its_own_mass_and_thrust_constant() -> None:
+    """Payload released, level, equal rotor speeds: a_z = g - k_f,i sum(w^2) / m_i for each vehicle."""
+    ideal = replace(VEHICLE, rotor=replace(VEHICLE.rotor, model="ideal"), drag_coeff_kg_m=0.0)
+    heavy = replace(ideal, mass_kg=1.7, rotor=replace(ideal.rotor, thrust_coeff=1.3 * ideal.rotor.thrust_coeff))
+    plant = Plant(ideal, (0.0, 0.0, -5.0), (0.0, -1.0, -5.0), 1000.0, vehicle2=heavy)
+    plant.release_payload()
+    for i in (0, 1):
+        plant.set_motor_commands(i, np.full(4, 0.5))
+    plant.step(1)
+    thrust = 4 * (0.5 * VEHICLE.rotor.max_speed_rad_s) ** 2
+    for i, v in enumerate((ideal, heavy)):
+        want = VEHICLE.gravity_m_s2 - v.rotor.thrust_coeff * thrust / v.mass_kg
+        assert plant.accel_ned(i)[2] == pytest.approx(want, rel=1e-6)
+    assert abs(plant.accel_ned(0)[2] - plant.accel_ned(1)[2]) > 0.5
+
+
 def _run(overrides: dict, duration: float = 3.0) -> np.ndarray:
     sc = load_scenario("scenario4", overrides).with_duration(duration)
     return Simulation(sc, VEHICLE, GAINS).run().data
@@ -269,6 +304,7 @@ def test_an_empty_disturbances_table_is_the_nominal_run_bit_for_bit() -> None:
         ({"link.loss": 1.5}, "disturbances.link.loss", "must be <= 1"),
         ({"wind.speed_m_s": 3.0, "wind.mean_ned_m_s": [1, 0, 0]}, "disturbances.wind.speed_m_s", "not both"),
         ({"colour": 1}, "disturbances.colour", "unknown key"),
+        ({"mismatch.vehicle2.payload_mass": 2.0}, "disturbances.mismatch.vehicle2.payload_mass", "unknown key"),
     ],
 )
 def test_a_bad_disturbance_names_the_file_and_the_key(overrides: dict, key: str, words: str) -> None:

@@ -582,7 +582,7 @@ def heavy_level_state(rng, ddelta, dddelta, rates):
     constant while the formation translates with A_Q and yaws with delta', delta''."""
     vp = frictionless()
     prm = param_vector(vp)
-    prm[dyn.P_MQ] = HEAVY_MQ
+    prm[dyn.P_MQ] = prm[dyn.P_V2 + dyn.V_MQ] = HEAVY_MQ
     L = rng.uniform(0.6, 1.3)
     delta = rng.uniform(-math.pi, math.pi)
     O = rng.uniform(-3, 3, 3)
