@@ -136,12 +136,20 @@ def quiet_flight_stacks() -> Iterator[None]:
         logger.setLevel(level)
 
 
-def run_job(job: Job) -> tuple[dict[str, Any], float]:
-    """One run -> (its table row, its wall time). Never raises: an exception is a ``fault`` row."""
+def job_row(job: Job, outcome: str = "", reason: str = "") -> dict[str, Any]:
+    """A row's identity and drawn values (and, for a run that never finished, its outcome and reason)."""
     row: dict[str, Any] = {"key": job.key, "case": job.case, "seed": job.seed, "ude": job.ude,
                            "epsilon": job.epsilon if job.epsilon is not None else math.nan}  # fmt: skip
     for k, v in job.drawn:
         _flat(f"draw.{k}.", v, row)
+    if outcome:
+        row.update(outcome=outcome, reason=reason)
+    return row
+
+
+def run_job(job: Job) -> tuple[dict[str, Any], float]:
+    """One run -> (its table row, its wall time). Never raises: an exception is a ``fault`` row."""
+    row = job_row(job)
     try:
         with quiet_flight_stacks():
             res = Simulation(job.scenario, job.vehicle, job.gains, ude_enabled=job.ude).run()

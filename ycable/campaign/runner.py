@@ -7,12 +7,13 @@ orders the table. Rows are kept as runs finish, so an interrupted campaign resum
 from __future__ import annotations
 
 import logging
+import math
 import os
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from ycable.campaign.jobs import Job, run_job
+from ycable.campaign.jobs import Job, job_row, run_job
 from ycable.campaign.store import ResultStore
 
 log = logging.getLogger("ycable.campaign")
@@ -21,8 +22,7 @@ log = logging.getLogger("ycable.campaign")
 @dataclass
 class RunStats:
     ran: int
-    skipped: int
-    workers: int
+    workers: int  # at the end of the campaign (a remote cluster's workers may come and go)
     worker_rss_mb: list[float]
 
 
@@ -45,7 +45,7 @@ def run_in_process(todo: list[Job], store: ResultStore, progress: bool) -> RunSt
     for job in todo:
         store.add(*run_job(job))
         step()
-    return RunStats(len(todo), 0, 1, [])
+    return RunStats(len(todo), 1, [])
 
 
 def _rss_mb() -> float:
@@ -69,17 +69,21 @@ def run_on_dask(todo: list[Job], store: ResultStore, scheduler: str | None, work
     else:
         client = Client(scheduler, timeout="30s")
     try:
-        n_workers = len(client.scheduler_info()["workers"])
-        if n_workers == 0:
+        if not client.scheduler_info()["workers"]:
             client.wait_for_workers(1, timeout=60)
-            n_workers = len(client.scheduler_info()["workers"])
         step = _bar(len(todo), progress)
         futures = client.map(run_job, todo, pure=False)
+        job_of = dict(zip(futures, todo, strict=True))
         for fut in as_completed(futures):
-            store.add(*fut.result())
+            try:
+                row, wall = fut.result()
+            except Exception as exc:  # the worker died under it (run_job itself never raises): still a row
+                log.error("%s: lost with its worker: %s", job_of[fut].key, exc)
+                row, wall = job_row(job_of[fut], "fault", f"the Dask worker running it was lost: {exc}"), math.nan
+            store.add(row, wall)
             step()
         rss = sorted(client.run(_rss_mb).values())
-        return RunStats(len(todo), 0, n_workers, rss)
+        return RunStats(len(todo), len(rss), rss)
     finally:
         client.close()
         if cluster is not None:
