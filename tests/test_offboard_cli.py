@@ -119,7 +119,10 @@ def test_one_process_flies_both_vehicles(tmp_path: Path) -> None:
     over Zenoh; with --exit-at-end it flies the mission, hands both back and exits 0 by itself."""
     sitl = load_sitl().with_all_ports(free_ports(len(load_sitl().all_ports())))
     ports = ",".join(map(str, sitl.all_ports()))
-    speed = "2"
+    # real time: two controllers in one process at twice real time on a loaded 2-core machine once got 58 %
+    # of their telemetry rate (a fresh-clone make test, 2026-12-21), and the telemetry watchdog rightly handed
+    # back; what this test checks (one process, two peers, exit at the end) does not need the speed-up
+    speed = "1"
     plant = subprocess.Popen([sys.executable, "-m", "ycable", "plant", "scenario1", "--vehicle-mode", "--out",
                               str(tmp_path / "plant"), "--ports", ports, "--duration", "90", "--speed", speed],
                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
