@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,12 +31,7 @@ from ground.campaign_config import load_campaign
 from ycable.campaign.jobs import make_jobs, run_job
 from ycable.campaign.runner import run_in_process, run_on_dask
 from ycable.campaign.store import ResultStore
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from ycable.launcher.children import free_ports
 
 
 def main() -> None:
@@ -90,7 +84,7 @@ def main() -> None:
                 for f in ("table.csv", "table.parquet"))  # fmt: skip
     print(f"  table identical to the one-process table: {same1}")
 
-    port = free_port()
+    port = free_ports(1)[0]
     address = f"tcp://127.0.0.1:{port}"
     exe = str(Path(sys.executable).parent / "dask")
     quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ycable.launcher.children import free_ports
+
 STEP_S = 0.004
 GT_EVERY = 5
 
@@ -55,10 +57,10 @@ def read_exact(sock: socket.socket, n: int, buf: bytearray) -> None:
         got += k
 
 
-def plant(port0: int, steps: int) -> None:
+def plant(hil_ports: list[int], steps: int) -> None:
     sensors, with_truth, answer = frames()
     listeners = []
-    for port in (port0, port0 + 1):
+    for port in hil_ports:
         s = socket.socket()
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind(("127.0.0.1", port))
@@ -83,7 +85,7 @@ def plant(port0: int, steps: int) -> None:
         c.close()
 
 
-def stack(port0: int, instance: int, steps: int, zenoh_port: int, use_zenoh: bool) -> None:
+def stack(hil_port: int, instance: int, steps: int, zenoh_ports: list[int], use_zenoh: bool) -> None:
     sensors, with_truth, answer = frames()
     pub = None
     got: dict[int, bytes] = {}
@@ -96,9 +98,9 @@ def stack(port0: int, instance: int, steps: int, zenoh_port: int, use_zenoh: boo
         conf = zenoh.Config()
         conf.insert_json5("mode", '"peer"')
         conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{zenoh_port + instance}"]')
+        conf.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{zenoh_ports[instance]}"]')
         if instance == 1:
-            conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{zenoh_port}"]')
+            conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{zenoh_ports[0]}"]')
         session = zenoh.open(conf)
         pub = session.declare_publisher(f"ycable/floor/{instance}", congestion_control=zenoh.CongestionControl.BLOCK)
 
@@ -111,7 +113,7 @@ def stack(port0: int, instance: int, steps: int, zenoh_port: int, use_zenoh: boo
         session.declare_subscriber(f"ycable/floor/{1 - instance}", on_sample)
         packet = bytearray(PACKET_SIZE)
         time.sleep(1.0)  # the two sessions find each other
-    sock = socket.create_connection(("127.0.0.1", port0 + instance))
+    sock = socket.create_connection(("127.0.0.1", hil_port))
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     buf = bytearray(len(with_truth))
     for k in range(steps):
@@ -128,33 +130,24 @@ def stack(port0: int, instance: int, steps: int, zenoh_port: int, use_zenoh: boo
     sock.close()
 
 
-def free_base(n: int) -> int:
-    while True:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            p = int(s.getsockname()[1])
-        if p + n < 60000:
-            return p
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--steps", type=int, default=10000)
     ap.add_argument("--no-zenoh", action="store_true", help="the TCP lockstep alone")
     ap.add_argument("--role", choices=("plant", "stack"), help=argparse.SUPPRESS)
     ap.add_argument("--instance", type=int, default=0, help=argparse.SUPPRESS)
-    ap.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
-    ap.add_argument("--zenoh-port", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--ports", default="", help=argparse.SUPPRESS)  # HIL0,HIL1,ZENOH0,ZENOH1
     args = ap.parse_args()
-    if args.role == "plant":
-        plant(args.port, args.steps)
+    if args.role is not None:
+        ports = [int(p) for p in args.ports.split(",")]
+        if args.role == "plant":
+            plant(ports[:2], args.steps)
+        else:
+            stack(ports[args.instance], args.instance, args.steps, ports[2:], not args.no_zenoh)
         return
-    if args.role == "stack":
-        stack(args.port, args.instance, args.steps, args.zenoh_port, not args.no_zenoh)
-        return
-    base = free_base(4)
-    me = [sys.executable, str(Path(__file__).resolve()), "--steps", str(args.steps), "--port", str(base),
-          "--zenoh-port", str(base + 2)] + (["--no-zenoh"] if args.no_zenoh else [])  # fmt: skip
+    ports = ",".join(map(str, free_ports(4)))
+    me = [sys.executable, str(Path(__file__).resolve()), "--steps", str(args.steps), "--ports", ports]
+    me += ["--no-zenoh"] if args.no_zenoh else []
     p = subprocess.Popen([*me, "--role", "plant"], stdout=subprocess.PIPE, text=True)
     assert p.stdout is not None and p.stdout.readline().strip() == "ready"
     stacks = [subprocess.Popen([*me, "--role", "stack", "--instance", str(i)]) for i in (0, 1)]

@@ -25,22 +25,47 @@ class PeerLink(Protocol):
 
 
 class InProcessPeerBus:
-    """Both vehicles' mailboxes in one process; ``link(i)`` is vehicle i's end."""
+    """Both vehicles' mailboxes in one process; ``link(i)`` is vehicle i's end.
 
-    def __init__(self) -> None:
-        # two slots per sender, indexed by seq parity: a reader of k-1 never races a writer of k
-        self._slots = {vid: (PeerPacket(), PeerPacket()) for vid in (1, 2)}
+    ``loss`` and ``delay_ticks`` make the link faulty (``[disturbances.link]``) under the same delivery rule:
+    each packet is lost with probability ``loss`` (a seeded draw per sender and packet) and arrives
+    ``delay_ticks`` position ticks late, so at tick k a vehicle asking for its peer's packet of tick k-1 gets
+    the one of tick k-1-d, or nothing if that one was lost, which the flight stack handles as it handles a
+    packet Zenoh did not deliver (the leader drops the cooperation term, the follower holds position; each
+    counts in ``peer_missing``)."""
+
+    def __init__(self, loss: float = 0.0, delay_ticks: int = 0, seed: int = 0) -> None:
+        self.loss = loss
+        self.delay = delay_ticks
+        # delay + 2 slots per sender, indexed by seq: a reader of k-1-d never races a writer of k
+        self._ring = {vid: [PeerPacket() for _ in range(delay_ticks + 2)] for vid in (1, 2)}
+        self._rngs = (
+            {vid: np.random.default_rng(np.random.SeedSequence([seed, 0x6C696E6B, vid])) for vid in (1, 2)}
+            if loss > 0
+            else None
+        )
+        self.lost = {1: 0, 2: 0}
 
     def link(self, vehicle_id: int) -> InProcessPeerLink:
         return InProcessPeerLink(self, vehicle_id)
 
     def _publish(self, packet: PeerPacket) -> None:
         # validation is the receiver's job (FlightStack), whatever the transport
-        self._slots[packet.vehicle_id][packet.seq % 2].copy_from(packet)
+        vid = packet.vehicle_id
+        if vid not in self._ring:
+            return
+        ring = self._ring[vid]
+        slot = ring[packet.seq % len(ring)]
+        slot.copy_from(packet)
+        if self._rngs is not None and self._rngs[vid].random() < self.loss:  # a draw for every packet
+            slot.seq = -(2**62)  # never matches a tick
+            self.lost[vid] += 1
 
     def _receive(self, sender: int, seq: int) -> PeerPacket | None:
-        slot = self._slots[sender][seq % 2]
-        return slot if slot.seq == seq and slot.vehicle_id == sender else None
+        want = seq - self.delay
+        ring = self._ring[sender]
+        slot = ring[want % len(ring)]
+        return slot if slot.seq == want and slot.vehicle_id == sender else None
 
 
 class InProcessPeerLink:
@@ -56,39 +81,3 @@ class InProcessPeerLink:
 
     def receive(self, seq: int) -> PeerPacket | None:
         return self.bus._receive(self.peer_id, seq)
-
-
-class FaultyPeerBus(InProcessPeerBus):
-    """The in-process bus with a faulty link (``[disturbances.link]``), under the same delivery rule.
-
-    Each packet is lost with probability ``loss`` (a seeded draw per sender and packet) and arrives
-    ``delay_ticks`` position ticks late: at tick k a vehicle asks for its peer's packet of tick k-1, as
-    over Zenoh, and gets the one of tick k-1-d, or nothing if that one was lost, which the flight stack
-    handles as it handles a packet Zenoh did not deliver (the leader drops the cooperation term, the
-    follower holds position; each counts in ``peer_missing``)."""
-
-    def __init__(self, loss: float, delay_ticks: int, seed: int) -> None:
-        super().__init__()
-        self.loss = loss
-        self.delay = delay_ticks
-        depth = delay_ticks + 2
-        self._ring = {vid: [PeerPacket() for _ in range(depth)] for vid in (1, 2)}
-        self._rngs = {vid: np.random.default_rng(np.random.SeedSequence([seed, 0x6C696E6B, vid])) for vid in (1, 2)}
-        self.lost = {1: 0, 2: 0}
-
-    def _publish(self, packet: PeerPacket) -> None:
-        vid = packet.vehicle_id
-        if vid not in self._ring:
-            return
-        drop = self._rngs[vid].random() < self.loss  # drawn for every packet: the sequence is the packets'
-        slot = self._ring[vid][packet.seq % len(self._ring[vid])]
-        slot.copy_from(packet)
-        if drop:
-            slot.seq = -(2**62)  # never matches a tick
-            self.lost[vid] += 1
-
-    def _receive(self, sender: int, seq: int) -> PeerPacket | None:
-        want = seq - self.delay
-        ring = self._ring[sender]
-        slot = ring[want % len(ring)]
-        return slot if slot.seq == want and slot.vehicle_id == sender else None

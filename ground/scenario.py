@@ -35,7 +35,6 @@ class Scenario:
     release_s: float | None = None  # open the release hook at this time (the payload drops)
     source: str = ""
     disturbances: Disturbances = field(default=NONE)  # [disturbances]: wind, mismatch, measurement and link faults
-    disturb_overrides: tuple[tuple[str, Any], ...] = ()  # the dotted overrides applied (for the SITL processes)
 
     def with_duration(self, duration_s: float) -> Scenario:
         if not duration_s > 0:
@@ -113,7 +112,6 @@ def load_scenario(name_or_path: str, disturb: dict[str, Any] | None = None) -> S
         release_s=release_s,
         source=str(path),
         disturbances=load_disturbances(root, -init.vector("vehicle1_pos_ned_m", 3)[2]),
-        disturb_overrides=tuple((disturb or {}).items()),
     )
     for t in (root, init, plant, logt, ref):
         t.done()

@@ -5,8 +5,6 @@ here, so a seeded disturbance gives the same run in one process and in lockstep 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from ground.config import VehicleParams
@@ -18,23 +16,26 @@ from sim_plant.plant import Plant
 from sim_plant.wind import WindField
 
 
-@dataclass
 class DisturbedPlant:
-    """The plant with the true (mismatched) vehicle, the wind and the actuation delay, and each vehicle's
+    """The plant with the true (mismatched) vehicles, the wind and the actuation delay, and each vehicle's
     measurement errors (None when the measurement is perfect: the nominal path reads the truth as before)."""
 
-    plant: Plant
-    measurement: list[MeasurementErrors] | None
-    truth: np.ndarray  # scratch: one vehicle's true state row
+    def __init__(self, plant: Plant, measurement: list[MeasurementErrors] | None) -> None:
+        self.plant = plant
+        self.measurement = measurement
+        self._truth = np.zeros(STATE_ROW)  # the last estimated vehicle's true row, and views of its parts
+        self.truth_parts = (self._truth[0:3], self._truth[3:6], self._truth[6:9], self._truth[9:12])
 
     def estimate(self, i: int, pos: np.ndarray, vel: np.ndarray, eul: np.ndarray, om: np.ndarray) -> None:
-        """Vehicle i's estimate now (at the plant's tick) into the given arrays (the truth without errors)."""
+        """Vehicle i's estimate now (at the plant's tick) into the given arrays (the truth without errors).
+
+        With errors, ``truth_parts`` then hold vehicle i's true position, velocity, Euler angles and rates
+        (read once: the SITL server sends them as the ground truth)."""
         if self.measurement is None:
             self.plant.read_vehicle(i, pos, vel, eul, om)
             return
-        row = self.truth
-        self.plant.read_vehicle(i, row[0:3], row[3:6], row[6:9], row[9:12])
-        est = self.measurement[i].apply(self.plant.ticks, row)
+        self.plant.read_vehicle(i, *self.truth_parts)
+        est = self.measurement[i].apply(self.plant.ticks, self._truth)
         pos[:] = est[0:3]
         vel[:] = est[3:6]
         eul[:] = est[6:9]
@@ -66,4 +67,4 @@ def build_plant(scenario: Scenario, vehicle: VehicleParams, attitude_hz: float, 
     meas = None
     if m.noisy or delay > 0:
         meas = [MeasurementErrors(m, d.seed, i, tick_s, delay) for i in (0, 1)]
-    return DisturbedPlant(plant, meas, np.zeros(STATE_ROW))
+    return DisturbedPlant(plant, meas)

@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 
 from ground.config import Gains, VehicleParams
-from ground.disturbances import check_applicable
 from ground.kinematics import rot_body_to_ned
 from ground.log_rows import PLANT_ROW
 from ground.scenario import Scenario
@@ -80,7 +79,6 @@ class PlantServer:
         self.substeps = int(round(ratio))
         self.log_every = int(round(self.exchange_hz / scenario.log_rate_hz))
         self.gt_every = max(1, int(round(self.exchange_hz / sitl.ground_truth_rate_hz)))
-        check_applicable(scenario.disturbances, "sitl", scenario.source)
         self.disturbed = build_plant(scenario, vehicle, gains.attitude_hz, scenario.plant_rate_hz)
         self.plant = self.disturbed.plant
         self.sel = selectors.DefaultSelector()
@@ -93,7 +91,6 @@ class PlantServer:
         self.t_sensors_s = 0.0
         self.t_answers_s = 0.0
         self._scratch = np.zeros((6, 3))
-        self._truth = np.zeros((4, 3))  # pos, vel NED, Euler, rates: the truth when the estimate has errors
         self._rot = np.zeros((3, 3))
 
     # -- sockets ----------------------------------------------------------------------------------
@@ -201,15 +198,14 @@ class PlantServer:
                 continue
             i = link.index
             self.disturbed.estimate(i, pos, vel_ned, eul, om)  # what the flight stack measures: ODOMETRY, gyro
-            t_pos, t_vel, t_eul, t_om = self._truth if self.disturbed.measurement else (pos, vel_ned, eul, om)
-            if self.disturbed.measurement:
-                p.read_vehicle(i, t_pos, t_vel, t_eul, t_om)
+            errors = self.disturbed.measurement is not None
+            t_pos, t_vel, t_eul, t_om = self.disturbed.truth_parts if errors else (pos, vel_ned, eul, om)
             R = self._rot
             rot_body_to_ned(t_eul[0], t_eul[1], t_eul[2], R)
             specific = p.accel_ned(i).copy()
             specific[2] -= p.vehicle.gravity_m_s2
             np.dot(R.T, specific, out=acc_b)
-            if self.disturbed.measurement:  # the velocity in the estimate's body axes
+            if errors:  # the velocity in the estimate's body axes
                 rot_body_to_ned(eul[0], eul[1], eul[2], R)
             np.dot(R.T, vel_ned, out=vel_b)
             msgs = [hil.hil_sensor(t_us, acc_b, om), hil.odometry(t_us, pos, eul, vel_b, om)]

@@ -219,7 +219,7 @@ def test_the_report_counts_the_ordering_seed_by_seed_and_finds_the_first_failure
     x = 2 (eps=2), never at eps=1."""
     import pyarrow as pa
 
-    from ycable.tools.campaign_report import Table, ordering_table, tolerance_table
+    from ycable.campaign.report import Table, ordering_table, tolerance_table
 
     err = {("eps=1", 0): 0.01, ("eps=1", 1): 0.02, ("eps=1", 2): 0.04,
            ("eps=2", 0): 0.02, ("eps=2", 1): 0.06, ("eps=2", 2): 0.03}  # fmt: skip

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.signal import welch
 
-from flightstack.peer import FaultyPeerBus
+from flightstack.peer import InProcessPeerBus
 from ground.config import load_gains, load_vehicle
 from ground.config_file import ConfigError
 from ground.disturbances import FT_M, Gust, MeasurementErrors, Wind, format_override, parse_override
@@ -181,7 +181,7 @@ def test_the_actuation_delay_is_exact_in_ticks(delay: int) -> None:
 
 
 def test_the_faulty_link_delays_by_whole_ticks_and_loses_the_set_share() -> None:
-    bus = FaultyPeerBus(loss=0.0, delay_ticks=3, seed=0)
+    bus = InProcessPeerBus(loss=0.0, delay_ticks=3, seed=0)
     a, b = bus.link(1), bus.link(2)
     for k in range(-1, 20):
         p = PeerPacket()
@@ -192,7 +192,7 @@ def test_the_faulty_link_delays_by_whole_ticks_and_loses_the_set_share() -> None
             assert got is not None and got.seq == k - 3
         else:
             assert got is None
-    lossy = FaultyPeerBus(loss=0.2, delay_ticks=0, seed=4)
+    lossy = InProcessPeerBus(loss=0.2, delay_ticks=0, seed=4)
     a = lossy.link(1)
     arrived = 0
     for k in range(20000):

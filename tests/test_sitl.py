@@ -9,6 +9,7 @@ import re
 import socket
 import threading
 import time
+from collections.abc import Callable
 from functools import cache
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from ground.peer_packet import PeerPacket
 from ground.scenario import load_scenario
 from ycable.harness.sim import Simulation
 from ycable.launcher.children import SitlError, free_ports, port_free
-from ycable.launcher.fuzz_driver import Sender, once_connected, start_fuzzers
+from ycable.launcher.fuzz_driver import once_connected, start_fuzzers
 from ycable.launcher.sitl import SitlRun, run_sitl
 from ycable.outputs.result import RunResult
 from zenoh_link.codec import PACKET_SIZE, encode
@@ -198,21 +199,18 @@ def _garbage_zenoh(port: int, stop: threading.Event) -> None:
             time.sleep(0.01)
 
 
-def test_garbage_on_the_hil_port_and_the_zenoh_keys_is_rejected_and_changes_nothing(
-    tmp_path: Path, sitl_dir: str
-) -> None:
-    """Random bytes, truncated and wrong-version packets are dropped and counted; the result is unchanged."""
+Inject = Callable[[SitlRun, threading.Event, list, list], None]
+
+
+def fly_while_injecting(tmp_path: Path, start: Inject) -> tuple[RunResult, list]:
+    """The clean run's SITL while ``start(run, stop, threads, closables)``, called once both stacks are
+    connected, starts its intruders; they are stopped, joined and closed afterwards, whatever happened."""
     stop = threading.Event()
-    threads: list[threading.Thread] = []
+    threads: list = []
+    keep: list = []
 
     def inject(run: SitlRun) -> None:
-        def go() -> None:
-            for target, arg in ((_garbage_hil, run.hil_ports[0]), (_garbage_zenoh, run.zenoh_ports[0])):
-                t = threading.Thread(target=target, args=(arg, stop), daemon=True)
-                t.start()
-                threads.append(t)
-
-        once_connected(run, go)
+        once_connected(run, lambda: start(run, stop, threads, keep))
 
     try:
         res = run_sitl("scenario4", tmp_path, duration_s=DURATION_S, on_started=inject)
@@ -220,6 +218,23 @@ def test_garbage_on_the_hil_port_and_the_zenoh_keys_is_rejected_and_changes_noth
         stop.set()
         for t in threads:
             t.join(5)
+        for k in keep:
+            k.close()
+    return res, threads
+
+
+def test_garbage_on_the_hil_port_and_the_zenoh_keys_is_rejected_and_changes_nothing(
+    tmp_path: Path, sitl_dir: str
+) -> None:
+    """Random bytes, truncated and wrong-version packets are dropped and counted; the result is unchanged."""
+
+    def start(run: SitlRun, stop: threading.Event, threads: list, keep: list) -> None:
+        for target, arg in ((_garbage_hil, run.hil_ports[0]), (_garbage_zenoh, run.zenoh_ports[0])):
+            t = threading.Thread(target=target, args=(arg, stop), daemon=True)
+            t.start()
+            threads.append(t)
+
+    res, _ = fly_while_injecting(tmp_path, start)
     s = res.summary
     assert s["hil_rejected"][0] > 0  # the intruder's actuator messages were not used
     zen = s["zenoh"]
@@ -232,21 +247,8 @@ def test_malformed_inputs_into_every_input_change_nothing(tmp_path: Path, sitl_d
     """Issue 13's fuzz, short (bench/fuzz_inputs.py sends 10^6 per input): 4000 malformed inputs into each
     of the eight inputs (both HIL ports, both GCS and API links, both Zenoh state keys) while the run flies:
     every process exits cleanly and the time series is the clean run's, bit for bit."""
-    stop = threading.Event()
-    senders: list[Sender] = []
-    keep: list[object] = []
-
-    def inject(run: SitlRun) -> None:
-        once_connected(run, lambda: start_fuzzers(run, 4000, 5, stop, senders, keep))
-
-    try:
-        res = run_sitl("scenario4", tmp_path, duration_s=DURATION_S, on_started=inject)
-    finally:
-        stop.set()
-        for t in senders:
-            t.join(5)
-        for k in keep:
-            k.close()  # type: ignore[attr-defined]
+    res, senders = fly_while_injecting(tmp_path, lambda run, stop, threads, keep: start_fuzzers(
+        run, 4000, 5, stop, threads, keep))  # fmt: skip
     assert sorted(t.name for t in senders) == ["api1", "api2", "gcs1", "gcs2", "hil1", "hil2", "zenoh1", "zenoh2"]
     assert all(t.sent > 0 for t in senders), [(t.name, t.sent) for t in senders]
     stacks = [json.loads((tmp_path / f"vehicle{i}_stats.json").read_text()) for i in (1, 2)]

@@ -22,9 +22,8 @@ from ground.config import Gains, VehicleParams, load_gains, load_vehicle
 from ground.config_file import CONFIG_DIR
 from ground.scenario import Scenario, load_scenario
 from ycable.harness.sim import Simulation
-from ycable.outputs.result import RunResult
+from ycable.outputs.result import RunResult, position_errors
 
-OUTCOMES = ("ok", "slack", "diverged", "fault")
 # summary figures that are not a function of the seed (wall-clock time) stay out of the table: the table
 # of a campaign is the same bit for bit whoever runs it; they go to timing.csv
 WALL_CLOCK_KEYS = ("sim_wall_s", "real_time_factor")
@@ -87,19 +86,11 @@ def _flat(prefix: str, value: Any, out: dict[str, Any]) -> None:
 
 def steady_figures(res: RunResult, steady_from_s: float) -> dict[str, float]:
     """The errors in the steady-state window t >= steady_from_s: the figures the campaign's questions use."""
-    t = res.col("t_s")
-    w = t >= steady_from_s
+    w = res.col("t_s") >= steady_from_s
     if not w.any():
         return {}
     L_err = (res.col("L_m") - res.col("L_d_m"))[w]
-    e1 = np.stack([res.col(f"q1_{a}_m") - res.col(f"ref_{a}_m") for a in "xyz"], axis=1)[w]
-    L = res.col("L_d_m")[w]
-    d = res.col("ref_yaw_rad")[w]
-    ref2 = np.stack([res.col("ref_x_m")[w] + L * np.sin(d), res.col("ref_y_m")[w] - L * np.cos(d),
-                     res.col("ref_z_m")[w]], axis=1)  # fmt: skip
-    e2 = np.stack([res.col(f"q{2}_{a}_m")[w] for a in "xyz"], axis=1) - ref2
-    n1 = np.linalg.norm(e1, axis=1)
-    n2 = np.linalg.norm(e2, axis=1)
+    n1, n2 = (np.linalg.norm(e[w], axis=1) for e in position_errors(res))
     return {
         "steady_formation_size_error_max_m": float(np.max(np.abs(L_err))),
         "steady_formation_size_error_rms_m": float(np.sqrt(np.mean(L_err**2))),

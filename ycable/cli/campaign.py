@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from ground.campaign_config import load_campaign
 from ycable.campaign.figures import plot_campaign
-from ycable.campaign.jobs import OUTCOMES, make_jobs
+from ycable.campaign.jobs import make_jobs
+from ycable.campaign.report import Table, case_table
 from ycable.campaign.runner import run_in_process, run_on_dask
 from ycable.campaign.store import FolderError, ResultStore
 from ycable.cli.common import DEFAULT_RUNS_DIR, EXIT_OK, UsageError, eprint, user_input
@@ -21,8 +20,6 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     with user_input():
         campaign = load_campaign(args.campaign)
         if args.seeds is not None:
-            from dataclasses import replace
-
             campaign = replace(campaign, seeds=args.seeds)
         jobs = make_jobs(campaign, args.config_dir)
     out = Path(args.out) if args.out else DEFAULT_RUNS_DIR / f"campaign-{campaign.name}"
@@ -44,43 +41,13 @@ def cmd_campaign(args: argparse.Namespace) -> int:
                    + ", ".join(f"{m:.0f} MiB" for m in stats.worker_rss_mb))  # fmt: skip
     keys = [j.key for j in jobs]
     parquet, csv_path = store.write_table(keys)
-    table = store.table(keys)
+    table = Table(store.table(keys))
     figures = [] if args.no_plots else plot_campaign(table, out)
-    print(summary_text(table))
+    print(case_table(table))
     print(f"table: {parquet}, {csv_path}")
     if figures:
         print("figures: " + ", ".join(str(p) for p in figures))
     return EXIT_OK
-
-
-def _pct(v: np.ndarray, q: float) -> str:
-    v = v[np.isfinite(v)]
-    return f"{np.percentile(v, q) * 100:.2f}" if v.size else "-"
-
-
-def summary_text(table: Any) -> str:
-    """Per case: outcomes, and the steady errors' median and 95th percentile [cm]."""
-    case = np.array(table.column("case").to_pylist())
-    outcome = np.array(table.column("outcome").to_pylist())
-    cols = {n: np.array([math.nan if v is None else v for v in table.column(n).to_pylist()], dtype=float)
-            for n in ("steady_formation_size_error_max_m", "steady_position_error_max_m")
-            if n in table.column_names}  # fmt: skip
-    head = f"{'case':>10} {'runs':>5} " + " ".join(f"{o:>8}" for o in OUTCOMES)
-    head += "   L err max cm (median / p95)   pos err max cm (median / p95)"
-    lines = [head]
-    seen: list[str] = []
-    for c in case:
-        if c not in seen:
-            seen.append(c)
-    for c in seen:
-        m = case == c
-        counts = " ".join(f"{int(np.sum(outcome[m] == o)):>8}" for o in OUTCOMES)
-        errs = []
-        for n in ("steady_formation_size_error_max_m", "steady_position_error_max_m"):
-            v = cols.get(n, np.array([]))[m] if n in cols else np.array([])
-            errs.append(f"{_pct(v, 50):>12} / {_pct(v, 95):<10}")
-        lines.append(f"{c:>10} {int(m.sum()):>5} {counts}   {errs[0]}      {errs[1]}")
-    return "\n".join(lines)
 
 
 def register_campaign(sub: Any) -> None:

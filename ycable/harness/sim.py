@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from flightstack.peer import FaultyPeerBus, InProcessPeerBus
+from flightstack.peer import InProcessPeerBus
 from flightstack.trajectory import mission_trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from ground.config import Gains, VehicleParams
@@ -60,11 +60,8 @@ class Simulation:
         self.disturbed = build_plant(scenario, vehicle, gains.attitude_hz, plant_hz)
         self.plant = self.disturbed.plant
         link = scenario.disturbances.link
-        if link.active:
-            delay = whole_ticks(link.delay_s, gains.position_hz, scenario.source, "link.delay_s")
-            self.bus: InProcessPeerBus = FaultyPeerBus(link.loss, delay, scenario.disturbances.seed)
-        else:
-            self.bus = InProcessPeerBus()
+        delay = whole_ticks(link.delay_s, gains.position_hz, scenario.source, "link.delay_s")
+        self.bus = InProcessPeerBus(link.loss, delay, scenario.disturbances.seed)
         self.stacks = [
             FlightStack(1, vehicle, gains, self.bus.link(1), self.trajectory, ude_enabled),
             FlightStack(2, vehicle, gains, self.bus.link(2), None, ude_enabled),

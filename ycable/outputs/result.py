@@ -79,9 +79,7 @@ def summarize(res: RunResult, info: RunInfo) -> dict[str, object]:
     t = res.col("t_s")
     L_err = res.col("L_m") - res.col("L_d_m")
     tail = t >= t[-1] - min(5.0, 0.1 * t[-1])
-    e1 = np.stack([res.col(f"q1_{a}_m") - res.col(f"ref_{a}_m") for a in "xyz"], axis=1)
-    ref2 = _vehicle2_global_reference(res)
-    e2 = np.stack([res.col(f"q2_{a}_m") for a in "xyz"], axis=1) - ref2
+    e1, e2 = position_errors(res)
     yaw_err = [np.abs(np.angle(np.exp(1j * (res.col(f"q{i}_yaw_rad") - res.col("ref_yaw_rad"))))) for i in (1, 2)]
     # a column NaN throughout is a quantity this harness does not have (a baseline without a law has no UDE
     # estimates): absent, listed, not a divergence; every other value must be finite
@@ -123,6 +121,14 @@ def summarize(res: RunResult, info: RunInfo) -> dict[str, object]:
         summary["corridor_clearance_min_m"] = corridor_clearance(res, info.scenario)
     summary.update(info.extra)
     return summary
+
+
+def position_errors(res: RunResult) -> tuple[np.ndarray, np.ndarray]:
+    """Each vehicle's position minus its global reference, NED [m] (samples x 3): vehicle 1's is the logged
+    reference, vehicle 2's that plus the formation offset (30)."""
+    e1 = np.stack([res.col(f"q1_{a}_m") - res.col(f"ref_{a}_m") for a in "xyz"], axis=1)
+    e2 = np.stack([res.col(f"q2_{a}_m") for a in "xyz"], axis=1) - _vehicle2_global_reference(res)
+    return e1, e2
 
 
 def _vehicle2_global_reference(res: RunResult) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""What a campaign's table says: ``python -m ycable.tools.campaign_report DIR [--x KEY] [--bins N]``.
+"""What a campaign's table says: ``python -m ycable.campaign.report DIR [--x KEY] [--bins N]``.
 
 Prints, from DIR/table.parquet:
 - per case: the outcomes and the steady errors (median, 95th percentile, worst);
@@ -18,9 +18,11 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 THRESHOLD_M = 0.05
+OUTCOMES = ("ok", "slack", "diverged", "fault")  # what ycable.campaign.jobs.outcome gives, best first
 ERRORS = ("steady_formation_size_error_max_m", "steady_position_error_max_m")  # the 5 cm questions
 SHOWN = (*ERRORS, "formation_size_error_max_m")  # and the whole run's L error (Figure 12's, start-up included)
 SHORT = {"steady_formation_size_error_max_m": "L err", "steady_position_error_max_m": "pos err",
@@ -28,19 +30,27 @@ SHORT = {"steady_formation_size_error_max_m": "L err", "steady_position_error_ma
 
 
 class Table:
-    """The campaign's columns as numpy arrays (None -> NaN for numbers)."""
+    """A campaign's table as numpy arrays (None -> NaN for numbers): what the report, the figures and the
+    command's summary read."""
 
-    def __init__(self, path: Path) -> None:
-        t = pq.read_table(path)
+    def __init__(self, table: pa.Table | Path) -> None:
+        t = table if isinstance(table, pa.Table) else pq.read_table(table)
         self.n = t.num_rows
         self.cols = {n: t.column(n).to_pylist() for n in t.column_names}
         self.case = np.array(self.cols["case"])
         self.seed = np.array(self.cols["seed"])
         self.outcome = np.array(self.cols["outcome"])
-        self.cases: list[str] = list(dict.fromkeys(self.cols["case"]))
+        self.cases: list[str] = list(dict.fromkeys(self.cols["case"]))  # in campaign order
 
-    def num(self, name: str) -> np.ndarray:
+    def has(self, name: str) -> bool:
+        return name in self.cols
+
+    def num(self, name: str, missing_nan: bool = False) -> np.ndarray:
+        """A numeric column; a column no row has is all NaN with ``missing_nan`` (every run of it faulted),
+        else an error naming the columns there are (a typo in --x)."""
         if name not in self.cols:
+            if missing_nan:
+                return np.full(self.n, math.nan)
             raise SystemExit(f"no column {name!r} (columns: {', '.join(sorted(self.cols))})")
         return np.array([math.nan if v is None else float(v) for v in self.cols[name]])
 
@@ -59,10 +69,10 @@ def case_table(t: Table) -> str:
              + "".join(f"  {SHORT[e]} cm: median   p95  worst" for e in SHOWN)]  # fmt: skip
     for c in t.cases:
         m = t.case == c
-        counts = [int(np.sum(t.outcome[m] == o)) for o in ("ok", "slack", "diverged", "fault")]
+        counts = [int(np.sum(t.outcome[m] == o)) for o in OUTCOMES]
         row = f"{c:>9} {int(m.sum()):>5} {counts[0]:>5} {counts[1]:>5} {counts[2]:>8} {counts[3]:>5}"
         for e in SHOWN:
-            v = t.num(e)[m]
+            v = t.num(e, missing_nan=True)[m]
             v = v[np.isfinite(v)]
             med, p95, worst = (np.median(v), np.percentile(v, 95), v.max()) if v.size else (math.nan,) * 3
             row += f"  {'':>{len(SHORT[e]) + 5}}{_cm(med):>7} {_cm(p95):>6} {_cm(worst):>6}"
