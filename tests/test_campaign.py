@@ -232,3 +232,9 @@ def test_the_report_counts_the_ordering_seed_by_seed_and_finds_the_first_failure
     tol = tolerance_table(t, "draw.x", ("steady_formation_size_error_max_m",)).splitlines()
     assert "beyond 3" in tol[1] and "0/3" in tol[1]
     assert tol[2].split()[1] == "2" and "seed 1" in tol[2] and "1/3" in tol[2]
+
+
+@pytest.mark.parametrize("option", [("--seeds", "0"), ("--workers", "-1"), ("--seeds", "two")])
+def test_a_bad_count_on_the_command_line_is_refused(tmp_path: Path, option: tuple[str, str]) -> None:
+    assert main(["campaign", "smoke", "--out", str(tmp_path / "out"), *option]) == 2
+    assert not (tmp_path / "out").exists()

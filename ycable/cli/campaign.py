@@ -14,6 +14,7 @@ from ycable.campaign.report import Table, case_table
 from ycable.campaign.runner import run_in_process, run_on_dask
 from ycable.campaign.store import FolderError, ResultStore
 from ycable.cli.common import DEFAULT_RUNS_DIR, EXIT_OK, UsageError, eprint, user_input
+from ycable.tools.argtypes import positive_int
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
@@ -55,9 +56,11 @@ def register_campaign(sub: Any) -> None:
     p.add_argument("campaign", metavar="FILE", help="campaign name (configs/campaigns/NAME.toml) or a TOML path")
     p.add_argument("--out", metavar="DIR", help="results folder (default runs/campaign-<name>); resumes into it")
     p.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (tcp://host:8786)")
-    p.add_argument("--workers", type=int, metavar="N", help="local cluster's worker processes (default: cores)")
+    p.add_argument(
+        "--workers", type=positive_int, metavar="N", help="local cluster's worker processes (default: cores)"
+    )
     p.add_argument("--in-process", action="store_true", help="run every job here, one after the other (no Dask)")
-    p.add_argument("--seeds", type=int, metavar="N", help="override the file's seed count (a quick look)")
+    p.add_argument("--seeds", type=positive_int, metavar="N", help="override the file's seed count (a quick look)")
     p.add_argument("--config-dir", metavar="DIR", help="folder with vehicle.toml and gains.toml")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
