@@ -14,6 +14,8 @@ $(STAMP): pyproject.toml Makefile
 	# MAVProxy for tests/test_mavproxy.py, without the vtk/opencv its map3d module pulls in
 	$(PY) -m pip install --quiet defusedxml pyserial
 	$(PY) -m pip install --quiet --no-deps 'MAVProxy==1.8.75' pynmeagps
+	# numba's cache, once: no run compiles its kernels inside its own timing (ycable/harness/kernels.py)
+	$(PY) -m ycable.harness.kernels
 	touch $(STAMP)
 
 run: $(STAMP)

@@ -1,7 +1,7 @@
 """The floor of the three-process lockstep (issue 14): the SITL's processes exchanging the SITL's bytes and
 doing nothing else.
 
-Usage: .venv/bin/python bench/sitl_floor.py [--steps 10000] [--no-zenoh]
+Usage: .venv/bin/python bench/sitl_floor.py [--steps 10000] [--no-zenoh] [--hil-transport tcp|unix]
 
 Three processes, as `ycable sitl` runs them: a plant that, per 4 ms step, writes HIL_SENSOR + ODOMETRY
 (+ HIL_STATE_QUATERNION and the payload truth every 5th step, the ground-truth rate) to each stack over
@@ -9,7 +9,9 @@ TCP and waits for each one's HIL_ACTUATOR_CONTROLS; two stacks that read those b
 packet (its wire size) on Zenoh and wait for the peer's packet of the previous step, as the lockstep rule
 says, then answer. The messages are real pymavlink frames encoded once; nothing is parsed, integrated or
 computed. The real-time factor this reaches is what the SITL could reach with every part of a step but
-the exchange made free; `bench/sitl_speed.py` gives the SITL's own.
+the exchange made free; `bench/sitl_speed.py` gives the SITL's own. ``--hil-transport unix`` carries the
+HIL bytes over Unix stream sockets instead of TCP (the SITL's optional local transport). The processes
+are pinned as `ycable sitl` pins them (ycable.launcher.children.pin).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ycable.launcher.children import free_ports
+from ycable.launcher.children import Child, free_ports, pin
 
 STEP_S = 0.004
 GT_EVERY = 5
@@ -57,19 +59,29 @@ def read_exact(sock: socket.socket, n: int, buf: bytearray) -> None:
         got += k
 
 
-def plant(hil_ports: list[int], steps: int) -> None:
+def unix_path(port: int) -> str:
+    return f"/tmp/ycable-floor-{port}.sock"
+
+
+def plant(hil_ports: list[int], steps: int, unix: bool) -> None:
     sensors, with_truth, answer = frames()
     listeners = []
     for port in hil_ports:
-        s = socket.socket()
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        s.bind(("127.0.0.1", port))
+        if unix:
+            Path(unix_path(port)).unlink(missing_ok=True)
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.bind(unix_path(port))
+        else:
+            s = socket.socket()
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind(("127.0.0.1", port))
         s.listen(1)
         listeners.append(s)
     print("ready", flush=True)
     conns = [s.accept()[0] for s in listeners]
     for c in conns:
-        c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if not unix:
+            c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     buf = bytearray(len(answer))
     t0 = time.perf_counter()
     for k in range(steps):
@@ -85,7 +97,7 @@ def plant(hil_ports: list[int], steps: int) -> None:
         c.close()
 
 
-def stack(hil_port: int, instance: int, steps: int, zenoh_ports: list[int], use_zenoh: bool) -> None:
+def stack(hil_port: int, instance: int, steps: int, zenoh_ports: list[int], use_zenoh: bool, unix: bool) -> None:
     sensors, with_truth, answer = frames()
     pub = None
     got: dict[int, bytes] = {}
@@ -113,8 +125,12 @@ def stack(hil_port: int, instance: int, steps: int, zenoh_ports: list[int], use_
         session.declare_subscriber(f"ycable/floor/{1 - instance}", on_sample)
         packet = bytearray(PACKET_SIZE)
         time.sleep(1.0)  # the two sessions find each other
-    sock = socket.create_connection(("127.0.0.1", hil_port))
-    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    if unix:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        sock.connect(unix_path(hil_port))
+    else:
+        sock = socket.create_connection(("127.0.0.1", hil_port))
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     buf = bytearray(len(with_truth))
     for k in range(steps):
         read_exact(sock, len(with_truth) if k % GT_EVERY == 0 else len(sensors), buf)
@@ -133,7 +149,8 @@ def stack(hil_port: int, instance: int, steps: int, zenoh_ports: list[int], use_
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--steps", type=int, default=10000)
-    ap.add_argument("--no-zenoh", action="store_true", help="the TCP lockstep alone")
+    ap.add_argument("--no-zenoh", action="store_true", help="the HIL lockstep alone")
+    ap.add_argument("--hil-transport", choices=("tcp", "unix"), default="tcp")
     ap.add_argument("--role", choices=("plant", "stack"), help=argparse.SUPPRESS)
     ap.add_argument("--instance", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--ports", default="", help=argparse.SUPPRESS)  # HIL0,HIL1,ZENOH0,ZENOH1
@@ -141,17 +158,21 @@ def main() -> None:
     if args.role is not None:
         ports = [int(p) for p in args.ports.split(",")]
         if args.role == "plant":
-            plant(ports[:2], args.steps)
+            plant(ports[:2], args.steps, args.hil_transport == "unix")
         else:
-            stack(ports[args.instance], args.instance, args.steps, ports[2:], not args.no_zenoh)
+            unix = args.hil_transport == "unix"
+            stack(ports[args.instance], args.instance, args.steps, ports[2:], not args.no_zenoh, unix)
         return
     ports = ",".join(map(str, free_ports(4)))
     me = [sys.executable, str(Path(__file__).resolve()), "--steps", str(args.steps), "--ports", ports]
     me += ["--no-zenoh"] if args.no_zenoh else []
+    me += ["--hil-transport", args.hil_transport]
     p = subprocess.Popen([*me, "--role", "plant"], stdout=subprocess.PIPE, text=True)
     assert p.stdout is not None and p.stdout.readline().strip() == "ready"
     stacks = [subprocess.Popen([*me, "--role", "stack", "--instance", str(i)]) for i in (0, 1)]
-    print(f"the floor, {'TCP lockstep + Zenoh peer exchange' if not args.no_zenoh else 'TCP lockstep alone'}:")
+    pin([Child("plant", p, Path()), *(Child(f"flightstack{i}", s, Path()) for i, s in enumerate(stacks))])
+    hil = args.hil_transport.upper()
+    print(f"the floor, {f'{hil} lockstep + Zenoh peer exchange' if not args.no_zenoh else f'{hil} lockstep alone'}:")
     print(p.stdout.read().strip())
     for s in stacks:
         s.wait(timeout=60)

@@ -39,8 +39,7 @@ def main() -> None:
         print(f"flight stack of vehicle {st['vehicle_id']}, per step [us]:")
         for k, v in st["timing_s"].items():
             print(f"  {k:28s} {1e6 * v / steps:8.1f}")
-        ctl = st["timing_s"]["flightstack_step_incl_zenoh"] - st["timing_s"]["zenoh_publish"]
-        ctl -= st["timing_s"]["zenoh_receive"]
+        ctl = st["timing_s"]["flightstack_step_incl_peer_receive"] - st["timing_s"]["zenoh_receive"]
         print(f"  {'controller (law only)':28s} {1e6 * ctl / steps:8.1f}")
 
 

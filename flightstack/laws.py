@@ -14,6 +14,7 @@ import numpy as np
 from numba import njit
 
 from ground import kinematics as kin
+from ground.kernel_cache import invalidate_on_change
 from ground.numerics import all_finite
 
 PSI, X, Y, Z = 0, 1, 2, 3
@@ -362,3 +363,6 @@ def body_to_ned(euler: np.ndarray, v_b: np.ndarray, out: np.ndarray) -> None:
     kin.rot_body_to_ned(euler[0], euler[1], euler[2], R)
     for k in range(3):
         out[k] = R[k, 0] * v_b[0] + R[k, 1] * v_b[1] + R[k, 2] * v_b[2]
+
+
+invalidate_on_change(__name__)  # the njit functions above compile in other modules: see ground.kernel_cache

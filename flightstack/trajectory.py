@@ -20,6 +20,7 @@ from numba import njit
 
 from ground.config import VehicleParams
 from ground.config_file import ConfigError
+from ground.kernel_cache import invalidate_on_change
 from ground.reference import CH_L, CH_X, CH_Y, CH_YAW, CHANNELS, KIND_STEP, KINDS, ReferenceSpec
 from ground.scenario import Scenario
 
@@ -122,3 +123,6 @@ def mission_trajectory(scenario: Scenario, vehicle: VehicleParams) -> Trajectory
         raise ConfigError(source, "initial", f"the vehicles start {start_m:.4g} m apart; the vehicle allows "
                           f"[{lo:.4g}, {hi:.4g}] m")  # fmt: skip
     return traj
+
+
+invalidate_on_change(__name__)  # the njit functions above compile in other modules: see ground.kernel_cache

@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import math
 import socket
+import struct
 import time
 from collections.abc import Callable
 
@@ -20,22 +21,25 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from ground import kinematics as kin
-from ground.geodesy import geodetic_from_ned
 from ground.kinematics import quat_from_euler
+from mavlink_bridge.hil_codec import (
+    FIELDS_ACCEL_GYRO,
+    HIL_FLAG_LOCKSTEP,
+    MODE_ARMED,
+    UNKNOWN_COVARIANCE,
+    FrameParser,
+    HilFrames,
+    Message,
+    hil_state_quaternion_fields,
+)
 from mavlink_bridge.tlog import TlogWriter
 
 log = logging.getLogger(__name__)
 
-HIL_FLAG_LOCKSTEP = 1
-MODE_ARMED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-FIELDS_ACCEL_GYRO = 0b111111  # HIL_SENSOR fields_updated: xyz accel, xyz gyro
 FIELDS_MAG = 0b111 << 6  # xyz magnetometer
 FIELDS_BARO = (1 << 9) | (1 << 11) | (1 << 12)  # abs_pressure, pressure_alt, temperature (PX4's SensorSource::BARO)
 GPS_COG_UNKNOWN = 65535
 GPS_MIN_SPEED_FOR_COG_M_S = 0.1  # below this the course over ground is reported unknown
-HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0  # PX4's default SITL home
-EARTH_RADIUS_M = 6378137.0
-UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # MAVLink: NaN in the first element = unknown
 GRIPPER_RELEASE = float(mavlink.GRIPPER_ACTION_RELEASE)  # MAV_CMD_DO_GRIPPER param2
 RELEASED_NAME = "RELEASED"  # NAMED_VALUE_FLOAT from the plant: 1 once the release hook has opened
 
@@ -48,8 +52,10 @@ def euler_from_quat(q: tuple[float, float, float, float] | list[float], out: np.
 class MavlinkStream:
     """One MAVLink v2 connection over a connected TCP socket: packing, parsing, counters, tlog.
 
-    Garbage in the byte stream is skipped by pymavlink's robust parser and counted in ``bad_data``;
-    a message of an unexpected type is the caller's to count.
+    Received bytes go through a :class:`~mavlink_bridge.hil_codec.FrameParser`: the four lockstep messages
+    are decoded by it, everything else by pymavlink's robust parser, with pymavlink's results. Garbage in
+    the byte stream is skipped and counted in ``bad_data``; a message of an unexpected type is the
+    caller's to count. ``frames`` is the stream's encoder for a lockstep step (:meth:`send_frames`).
     """
 
     def __init__(
@@ -64,13 +70,15 @@ class MavlinkStream:
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
         self.mav.robust_parsing = True
+        self.parser = FrameParser(self.mav)
+        self.frames = HilFrames(self.mav)  # one step's outgoing frames, numbered by self.mav like _pack
         self.tlog = tlog
         self.clock_us = clock_us or (lambda: int(time.time() * 1e6))
         self.bad_data = 0
         self.received = 0
         self.sent = 0
         self.closed = False
-        self._pending: list[mavlink.MAVLink_message] = []
+        self._timeout_s: float | None = -1.0  # poll's wait, as last set (-1: not yet)
         # where the time goes (bench/sitl_speed.py): packing+sending, blocked waiting, parsing
         self.t_send_s = 0.0
         self.t_wait_s = 0.0
@@ -97,25 +105,37 @@ class MavlinkStream:
             for b in bufs:
                 self.tlog.write(now, b)
 
+    def send_frames(self, frames: HilFrames) -> None:
+        """Send a step's frames encoded into ``frames`` (this stream's :attr:`frames`) in one ``sendall``;
+        ``t_send_s`` counts from the frames' reset (their encoding) to the end of the send."""
+        if frames.mav is not self.mav:
+            raise ValueError("the frames were numbered by another MAVLink link than this stream's")
+        view = frames.view()
+        self.sock.sendall(view)
+        self.t_send_s += time.perf_counter() - frames.t_reset_s
+        self.sent += len(frames)
+        if self.tlog is not None:
+            now = self.clock_us()
+            for start, end in frames.spans():
+                self.tlog.write(now, bytes(view[start:end]))
+
     def _pack(self, msg: mavlink.MAVLink_message) -> bytes:
         """Pack with the next sequence number (pymavlink's pack does not advance it; send does)."""
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         return buf
 
-    def poll(self, timeout_s: float | None) -> list[mavlink.MAVLink_message]:
+    def poll(self, timeout_s: float | None) -> list[Message]:
         """Messages available now, waiting up to ``timeout_s`` for the first bytes; [] on timeout.
 
         Sets ``closed`` when the peer closed the connection.
         """
-        if self._pending:
-            out, self._pending = self._pending, []
-            return out
-        self.sock.settimeout(timeout_s)
+        if timeout_s != self._timeout_s:
+            self._set_timeout(timeout_s)
         t0 = time.perf_counter()
         try:
             data = self.sock.recv(65536)
-        except TimeoutError:
+        except (TimeoutError, BlockingIOError):  # SO_RCVTIMEO elapsed, or nothing there without waiting
             return []
         except (ConnectionResetError, BrokenPipeError):
             data = b""
@@ -126,9 +146,26 @@ class MavlinkStream:
             return []
         return self._parse(data)
 
-    def _parse(self, data: bytes) -> list[mavlink.MAVLink_message]:
+    def _set_timeout(self, timeout_s: float | None) -> None:
+        """How ``poll`` waits, set only when it changes: one ``recv`` syscall per read.
+
+        Python's own socket timeout makes every read a ``poll`` + ``recv`` (and every ``settimeout`` an
+        ``ioctl``); a blocking socket with the kernel's SO_RCVTIMEO (and SO_SNDTIMEO, so a stalled peer
+        cannot block a send for ever) waits in the ``recv`` itself. 0 is a non-blocking read.
+        """
+        self._timeout_s = timeout_s
+        if timeout_s == 0.0:
+            self.sock.settimeout(0.0)
+            return
+        self.sock.settimeout(None)
+        whole = 0.0 if timeout_s is None else max(timeout_s, 1e-6)  # 0 in SO_RCVTIMEO: no timeout
+        tv = struct.pack("ll", int(whole), int(round((whole - int(whole)) * 1e6)))
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, tv)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, tv)
+
+    def _parse(self, data: bytes) -> list[Message]:
         t0 = time.perf_counter()
-        msgs = self.mav.parse_buffer(data) or []
+        msgs = self.parser.feed(data)
         self.t_parse_s += time.perf_counter() - t0
         good = []
         for m in msgs:
@@ -246,29 +283,10 @@ def hil_state_quaternion(
     home: tuple[float, float, float] | None = None,
 ) -> mavlink.MAVLink_hil_state_quaternion_message:
     """Ground truth, with NED position mapped to latitude/longitude around PX4's default home (spherical
-    approximation), or exactly (WGS-84) around ``home`` = (lat deg, lon deg, alt m AMSL)."""
-    if home is None:
-        lat = HOME_LAT_DEG + math.degrees(pos_ned[0] / EARTH_RADIUS_M)
-        lon = HOME_LON_DEG + math.degrees(pos_ned[1] / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
-        alt_m = HOME_ALT_M - float(pos_ned[2])
-    else:
-        lat, lon, alt_m = geodetic_from_ned(float(pos_ned[0]), float(pos_ned[1]), float(pos_ned[2]), *home)
-    alt_mm = int(round(alt_m * 1000.0))
-    cm = [int(max(-32767, min(32767, round(v * 100.0)))) for v in vel_ned]
-    mg = [int(max(-32767, min(32767, round(a / 9.80665 * 1000.0)))) for a in acc_b]
-    speed_cm = int(min(65535, round(math.hypot(*vel_ned) * 100.0)))
-    return mavlink.MAVLink_hil_state_quaternion_message(
-        time_us,
-        quat_from_euler(*map(float, euler)),
-        *map(float, omega_b),
-        int(round(lat * 1e7)),
-        int(round(lon * 1e7)),
-        alt_mm,
-        *cm,
-        speed_cm,
-        speed_cm,
-        *mg,
-    )
+    approximation), or exactly (WGS-84) around ``home`` = (lat deg, lon deg, alt m AMSL): the fields of
+    :func:`mavlink_bridge.hil_codec.hil_state_quaternion_fields`, which the plant's encoder shares."""
+    fields = hil_state_quaternion_fields(time_us, pos_ned, euler, omega_b, vel_ned, acc_b, home)
+    return mavlink.MAVLink_hil_state_quaternion_message(*fields)
 
 
 def actuator_controls(time_us: int, motors: np.ndarray, armed: bool) -> mavlink.MAVLink_hil_actuator_controls_message:

@@ -48,9 +48,14 @@ class MeasurementErrors:
         self.history = np.zeros((delay_ticks + 1, STATE_ROW))  # ring of true rows, tick k at k % (d + 1)
         self._draws = np.zeros((BLOCK_TICKS, STATE_ROW))
         self._k0 = -BLOCK_TICKS
-        self.k = -1
+        self.last = np.full(1, -1, dtype=np.int64)  # the last tick estimated (an array: compiled callers keep it)
         self.out = np.zeros(STATE_ROW)
         self._zero = np.zeros(STATE_ROW)
+
+    @property
+    def k(self) -> int:
+        """The last tick estimated (-1: none yet)."""
+        return int(self.last[0])
 
     def apply(self, k: int, truth: np.ndarray) -> np.ndarray:
         """Tick k's estimate from its true row (a view; ticks in order, a repeated tick returns the same)."""
@@ -58,15 +63,47 @@ class MeasurementErrors:
             return self.out
         if k != self.k + 1:
             raise RuntimeError(f"measurement asked for tick {k} after tick {self.k}: ticks come in order")
-        self.k = k
-        if k == 0:
-            self.history[:] = truth  # before tick d the estimate shows tick 0
+        self.draw_block(k)
+        self.step(k, truth)
+        return self.out
+
+    @property
+    def block_start(self) -> int:
+        """The tick of the current block's first row of draws (draw_block must run at its BLOCK_TICKS-th)."""
+        return self._k0
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                              np.ndarray, float, float]:  # fmt: skip
+        """What tick_estimate reads and writes (history, last, bias, noise, sigma, draws, zero, out, a, b), for a
+        compiled caller that draws its blocks through draw_block (ycable.harness.sim_loop)."""
+        return (self.history, self.last, self.bias, self.noise, self.sigma, self._draws, self._zero, self.out,
+                float(self.a), float(self.b))  # fmt: skip
+
+    def draw_block(self, k: int) -> None:
+        """Draw the next block of noise if tick k (> 0) is past the current one (the draws depend on k only)."""
         if k > 0 and k >= self._k0 + BLOCK_TICKS:
             self._k0 = k
             self.rng.standard_normal(out=self._draws)
-        estimate(self.history, k, truth, self.bias, self.noise, self.a, self.b, self.sigma,
-                 self._draws[k - self._k0] if k > 0 else self._zero, self.out)  # fmt: skip
-        return self.out
+
+    def step(self, k: int, truth: np.ndarray) -> None:
+        """Tick k's estimate into ``out`` (k the next tick; its draws drawn), in one compiled call."""
+        tick_estimate(self.history, self.last, k, self._k0, truth, self.bias, self.noise, self.a, self.b, self.sigma,
+                      self._draws, self._zero, self.out)  # fmt: skip
+
+
+@njit(cache=True)
+def tick_estimate(history: np.ndarray, last: np.ndarray, k: int, k0: int, truth: np.ndarray, bias: np.ndarray,
+                  noise: np.ndarray, a: float, b: float, sigma: np.ndarray, draws: np.ndarray, zero: np.ndarray,
+                  out: np.ndarray) -> None:  # fmt: skip
+    """MeasurementErrors.step: tick k's estimate (nothing if tick k is the one ``last`` holds), its draws
+    row k - k0 of ``draws`` (tick 0: none, the noise starts stationary); the in-process harness's compiled
+    loop calls this same function."""
+    if k == last[0]:
+        return
+    last[0] = k
+    if k == 0:
+        history[:] = truth  # before tick d the estimate shows tick 0
+    estimate(history, k, truth, bias, noise, a, b, sigma, draws[k - k0] if k > 0 else zero, out)
 
 
 @njit(cache=True)

@@ -11,8 +11,10 @@ import logging
 import math
 
 import numpy as np
+from numba import njit
 
 from ground.config import VehicleParams
+from ground.kernel_cache import invalidate_on_change
 from ground.kinematics import rot_body_to_ned
 from ground.log_rows import TRUTH_SIZE
 from sim_plant import dynamics as dyn
@@ -72,6 +74,68 @@ def param_vector(vp: VehicleParams, fix_quads: bool = False, vp2: VehicleParams 
     return prm
 
 
+# Plant.clock and Plant.accum: the stepping state advance() keeps (Plant's properties read them)
+C_TICKS, C_STEPS, C_SLACK_EVENTS = 0, 1, 2  # step() calls, physics steps, slack events
+A_T, A_MIN_TENSION, A_SLACK_TIME, A_SLACK = 0, 1, 2, 3  # time [s], min T_p [N], slack time [s], slack now (1/0)
+
+
+@njit(cache=True)
+def advance(
+    y: np.ndarray,
+    w_cmd: np.ndarray,
+    prm: np.ndarray,
+    dt: float,
+    n: int,
+    diag: np.ndarray,
+    cmd_ring: np.ndarray,
+    w_applied: np.ndarray,
+    wind: np.ndarray,
+    has_wind: bool,
+    clock: np.ndarray,
+    accum: np.ndarray,
+) -> int:
+    """One ``Plant.step`` (a tick) in one compiled call: the tick's wind sample held, the commands through the
+    actuation delay ring, n RK4 steps, the clock and the cable's slack accounting. Returns the dynamics
+    status (STATUS_OK, or why the step left the model's domain: the state stays at the last good step).
+
+    The in-process harness's compiled loop (ycable.harness.sim_loop) steps the plant with this same call."""
+    if has_wind:
+        for j in range(3):
+            prm[dyn.P_WIND + j] = wind[j]
+    w = w_cmd
+    depth = cmd_ring.shape[0]
+    if depth > 1:  # the delayed commands: this tick's in, the oldest out
+        k = clock[C_TICKS]
+        cmd_ring[k % depth, :] = w_cmd
+        w_applied[:] = cmd_ring[(k + 1) % depth]
+        w = w_applied
+    clock[C_TICKS] += 1
+    min_tp, status = dyn.rk4_steps(y, w, prm, dt, n, diag)
+    if status != dyn.STATUS_OK:
+        accum[A_T] = clock[C_STEPS] * dt
+        return status
+    clock[C_STEPS] += n
+    accum[A_T] = clock[C_STEPS] * dt
+    if not prm[dyn.P_RELEASED] > 0.5:
+        if min_tp < accum[A_MIN_TENSION]:
+            accum[A_MIN_TENSION] = min_tp
+        slack = min_tp <= 0.0
+        if slack and accum[A_SLACK] == 0.0:
+            clock[C_SLACK_EVENTS] += 1
+        if slack:
+            accum[A_SLACK_TIME] += n * dt
+        accum[A_SLACK] = 1.0 if slack else 0.0
+    return status
+
+
+@njit(cache=True)
+def plant_log_row(y: np.ndarray, diag: np.ndarray, prm: np.ndarray, accum: np.ndarray, out: np.ndarray) -> None:
+    """Plant.log_row compiled: time, ground truth (dynamics.truth_row), slack flag."""
+    out[0] = accum[A_T]
+    dyn.truth_row(y, diag, prm, out[1 : 1 + TRUTH_SIZE])
+    out[1 + TRUTH_SIZE] = accum[A_SLACK]
+
+
 class Plant:
     """Two quadrotors and the Y-cable payload, integrated with fixed-step RK4 at ``rate_hz``."""
 
@@ -92,7 +156,9 @@ class Plant:
         self.vehicle = vehicle
         self.vehicles = (vehicle, vehicle if vehicle2 is None else vehicle2)
         self.wind = wind
-        self.ticks = 0  # step() calls: the tick the wind and the actuation delay count in
+        self.clock = np.zeros(3, dtype=np.int64)  # C_*: ticks (step() calls), physics steps, slack events
+        self.accum = np.array([0.0, math.inf, 0.0, 0.0])  # A_*: time, min tension, slack time, slack now
+        self._no_wind = np.zeros(3)
         self.dt_s = 1.0 / rate_hz
         self.prm = param_vector(vehicle, fix_quads, vehicle2)
         self.y = np.zeros(dyn.STATE_SIZE)
@@ -100,12 +166,6 @@ class Plant:
         self.w_cmd = np.zeros(8)
         self._w_max = vehicle.rotor.max_speed_rad_s
         self._ideal = vehicle.rotor.ideal
-        self.t_s = 0.0
-        self.steps = 0
-        self.slack_events = 0
-        self.slack_time_s = 0.0
-        self._slack = False
-        self.min_tension_n = math.inf
         self.stand_left_s: list[float | None] = [None, None]  # when each vehicle left its launch stand
         self.y[0:3] = pos1_ned_m
         self.y[dyn.QUAD_STRIDE : dyn.QUAD_STRIDE + 3] = pos2_ned_m
@@ -198,29 +258,37 @@ class Plant:
 
         Raises PlantFault (state kept at the last good step) if the model's domain is left.
         """
-        w = self.w_cmd
-        if self.wind is not None:
-            self.prm[dyn.P_WIND : dyn.P_WIND + 3] = self.wind.sample(self.ticks)
-        ring = self._cmd_ring
-        if ring.shape[0] > 1:  # the delayed commands: this tick's in, the oldest out
-            ring[self.ticks % ring.shape[0]] = w
-            w = self._w_applied
-            w[:] = ring[(self.ticks + 1) % ring.shape[0]]
-        self.ticks += 1
-        min_tp, status = dyn.rk4_steps(self.y, w, self.prm, self.dt_s, n, self.diag)
+        wind = self._no_wind if self.wind is None else self.wind.sample(self.ticks)
+        status = advance(self.y, self.w_cmd, self.prm, self.dt_s, n, self.diag, self._cmd_ring, self._w_applied, wind,
+                         self.wind is not None, self.clock, self.accum)  # fmt: skip
         if status != dyn.STATUS_OK:
-            self.t_s = self.steps * self.dt_s
             raise PlantFault(FAULT_REASONS[status], self.t_s)
-        self.steps += n
-        self.t_s = self.steps * self.dt_s
-        if not self.released:
-            self.min_tension_n = min(self.min_tension_n, min_tp)
-            slack = min_tp <= 0.0
-            if slack and not self._slack:
-                self.slack_events += 1
-            if slack:
-                self.slack_time_s += n * self.dt_s
-            self._slack = slack
+
+    # -- the stepping state (advance() keeps it in clock and accum) -----------------------------
+    @property
+    def ticks(self) -> int:
+        """step() calls: the tick the wind and the actuation delay count in."""
+        return int(self.clock[C_TICKS])
+
+    @property
+    def steps(self) -> int:
+        return int(self.clock[C_STEPS])
+
+    @property
+    def t_s(self) -> float:
+        return float(self.accum[A_T])
+
+    @property
+    def slack_events(self) -> int:
+        return int(self.clock[C_SLACK_EVENTS])
+
+    @property
+    def slack_time_s(self) -> float:
+        return float(self.accum[A_SLACK_TIME])
+
+    @property
+    def min_tension_n(self) -> float:
+        return float(self.accum[A_MIN_TENSION])
 
     def _refresh(self) -> int:
         """Recompute the diagnostics of the current state; its domain status (dynamics.STATUS_*)."""
@@ -229,7 +297,7 @@ class Plant:
     # -- outputs --------------------------------------------------------------------------------
     @property
     def slack(self) -> bool:
-        return self._slack
+        return bool(self.accum[A_SLACK])
 
     def quad_state(self, i: int) -> np.ndarray:
         o = dyn.QUAD_STRIDE * i
@@ -261,9 +329,7 @@ class Plant:
 
     def log_row(self, out: np.ndarray) -> None:
         """One plant row of :mod:`ground.log_rows`: time, ground truth, slack flag."""
-        out[0] = self.t_s
-        self.truth_row(out[1 : 1 + TRUTH_SIZE])
-        out[1 + TRUTH_SIZE] = 1.0 if self.slack else 0.0
+        plant_log_row(self.y, self.diag, self.prm, self.accum, out)
 
     @property
     def alpha(self) -> float:
@@ -296,3 +362,6 @@ class Plant:
     @property
     def payload_vel_ned(self) -> np.ndarray:
         return self.diag[dyn.D_PAYLOAD_VEL : dyn.D_PAYLOAD_VEL + 3]
+
+
+invalidate_on_change(__name__)  # the njit functions above compile in other modules: see ground.kernel_cache

@@ -79,6 +79,7 @@ class PlantServer:
         self.substeps = int(round(ratio))
         self.log_every = int(round(self.exchange_hz / scenario.log_rate_hz))
         self.gt_every = max(1, int(round(self.exchange_hz / sitl.ground_truth_rate_hz)))
+        self.vehicle = vehicle
         self.disturbed = build_plant(scenario, vehicle, gains.attitude_hz, scenario.plant_rate_hz)
         self.plant = self.disturbed.plant
         self.sel = selectors.DefaultSelector()
@@ -208,14 +209,20 @@ class PlantServer:
             if errors:  # the velocity in the estimate's body axes
                 rot_body_to_ned(eul[0], eul[1], eul[2], R)
             np.dot(R.T, vel_ned, out=vel_b)
-            msgs = [hil.hil_sensor(t_us, acc_b, om), hil.odometry(t_us, pos, eul, vel_b, om)]
-            if k % self.gt_every == 0 or self._truth_now:
-                truth = hil.hil_state_quaternion(t_us, t_pos, t_eul, t_om, t_vel, acc_b)
-                msgs[1:1] = [truth, *self._payload_truth(t_us)]
+            # in sending order: [STATUSTEXT], HIL_SENSOR, [HIL_STATE_QUATERNION, payload truth], ODOMETRY last
+            # (the flight stack ticks on it)
+            frames = link.stream.frames
+            frames.reset()
             if self._event is not None:
-                msgs.insert(0, hil.statustext(*self._event))
+                frames.append_message(hil.statustext(*self._event))
+            frames.hil_sensor(t_us, acc_b, om)
+            if k % self.gt_every == 0 or self._truth_now:
+                frames.hil_state_quaternion(t_us, t_pos, t_eul, t_om, t_vel, acc_b)
+                for truth in self._payload_truth(t_us):
+                    frames.append_message(truth)
+            frames.odometry(t_us, pos, eul, vel_b, om)
             try:
-                link.stream.send_many(msgs)
+                link.stream.send_frames(frames)
             except OSError:
                 link.lost = True
 
@@ -239,6 +246,7 @@ class PlantServer:
         rows = np.full((n_steps // self.log_every + 1, PLANT_ROW), np.nan)
         # the scenario's scheduled release, at the same step boundary as the in-process harness's
         release_k = None if sc.release_s is None else int(round(sc.release_s * self.exchange_hz))
+        self._compile_kernels()
         self.wait_for_vehicles()
         wall0 = time.perf_counter()
         row = 0
@@ -302,6 +310,20 @@ class PlantServer:
         }
         (self.out_dir / "plant_stats.json").write_text(json.dumps(stats, indent=2))
         return stats
+
+    def _compile_kernels(self) -> None:
+        """Compile the physics and measurement kernels, or load them from numba's cache, on a throwaway plant
+        of the same scenario while the stacks start: compiling is start-up, not the first lockstep step."""
+        warm = build_plant(self.scenario, self.vehicle, self.exchange_hz, self.scenario.plant_rate_hz)
+        pos, vel, eul, om, _, _ = self._scratch.copy()
+        warm.estimate(0, pos, vel, eul, om)
+        warm.plant.accel_ned(0)
+        warm.plant.log_row(np.zeros(PLANT_ROW))
+        rot_body_to_ned(0.0, 0.0, 0.0, np.zeros((3, 3)))
+        try:
+            warm.plant.step(self.substeps)
+        except PlantFault:
+            pass  # the run will meet it, and report it, itself
 
     def _await_answers(self, k: int) -> None:
         t_us = self._clock_us()

@@ -152,6 +152,12 @@ class WindField:
             self._fill(k)
         return self._block[k - self._k0]
 
+    def block(self, k: int) -> tuple[np.ndarray, int]:
+        """The block of ticks that holds tick k (computed if k starts the next one) and its first tick, for a
+        compiled stepper that reads tick j's wind at row j - first (ycable.harness.sim_loop)."""
+        self.sample(k)
+        return self._block, self._k0
+
     def _fill(self, k0: int) -> None:
         self._k0 = k0
         blk = self._block

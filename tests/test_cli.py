@@ -5,6 +5,7 @@ Runs are 2 s of scenario4 (hover) so the whole file stays well under 30 s.
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import subprocess
@@ -20,6 +21,10 @@ from ycable import cli
 from ycable.cli import sim as cli_sim
 from ycable.cli import sweep
 from ycable.outputs import run_folder as output
+
+# every command's module now, at collection: the campaign's load pyarrow, which imports ssl, and the unit
+# tier's socket guard (conftest.py) would refuse that inside a test
+cli.all_subcommands()
 
 DURATION_S = 2.0
 LOG_HZ = 125.0  # scenario4's log rate
@@ -190,10 +195,33 @@ def test_extra_subcommands_plug_in(capsys: pytest.CaptureFixture[str]) -> None:
         p = sub.add_parser("hello")  # type: ignore[attr-defined]
         p.set_defaults(func=lambda args: 0)
 
-    parser = cli.build_parser([*cli.SUBCOMMANDS, register_hello])
+    parser = cli.build_parser([*cli.all_subcommands(), register_hello])
     args = parser.parse_args(["hello"])
     assert args.func(args) == 0
     assert parser.parse_args(["sim", "scenario4"]).func is cli_sim.cmd_sim
+
+
+def test_command_table_names_what_each_module_registers() -> None:
+    """main imports only the module of the command it runs, so the table must name the right one."""
+    for command in cli.COMMANDS:
+        sub = argparse.ArgumentParser().add_subparsers()
+        cli.register_function(command)(sub)
+        assert command in sub.choices, f"{cli.COMMANDS[command]} does not register {command!r}"
+
+
+@pytest.mark.processes
+def test_a_sitl_child_loads_only_its_own_command(tmp_path: Path) -> None:
+    """`ycable flightstack` / `ycable plant` (three per SITL run) start without Dask, matplotlib, the
+    offboard controller or each other's module: start-up is part of every SITL run's wall time."""
+    heavy = ["dask", "distributed", "matplotlib", "pyarrow", "ycable.offboard.main", "ycable.campaign.runner"]
+    for command, other in (("flightstack", "ycable.harness.plant_main"), ("plant", "ycable.harness.flightstack_main")):
+        code = (
+            "import sys\nfrom ycable import cli\n"
+            f"assert cli.main([{command!r}, '--help']) == 0\n"
+            f"print([m for m in {[*heavy, other]!r} if m in sys.modules])"
+        )
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+        assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
 
 
 @pytest.mark.processes

@@ -39,17 +39,35 @@ TLOG_EPOCH_US = 1_767_225_600_000_000  # 2026-01-01T00:00:00Z: tlog stamps = epo
 HEARTBEAT_PERIOD_US = 1_000_000
 
 
-class TimedLink:
-    """The PeerLink handed to the FlightStack: the Zenoh link, with the time spent in it accounted."""
+class DeferredLink:
+    """The PeerLink handed to the FlightStack: the Zenoh link, with the put held until the answer is out.
+
+    The lockstep rule lets the peer use this tick's packet only at its next tick, so the put need not
+    delay this tick's HIL_ACTUATOR_CONTROLS: ``publish`` keeps a copy of the packet and ``flush``,
+    called right after the answer is sent, puts it while the plant integrates. Receiving is not
+    deferred. The time spent in each is accounted for ``bench/sitl_speed.py``.
+    """
 
     def __init__(self, link: ZenohPeerLink) -> None:
         self.link = link
+        self._held = PeerPacket()
+        self._holding = False
         self.t_publish_s = 0.0
         self.t_receive_s = 0.0
 
     def publish(self, packet: PeerPacket) -> None:
+        if self._holding:  # two packets in one tick (a reset and a position tick): keep the order
+            self.flush()
+        self._held.copy_from(packet)
+        self._holding = True
+
+    def flush(self) -> None:
+        """Put the held packet, if any (after the tick's answer)."""
+        if not self._holding:
+            return
+        self._holding = False
         t0 = time.perf_counter()
-        self.link.publish(packet)
+        self.link.publish(self._held)
         self.t_publish_s += time.perf_counter() - t0
 
     def receive(self, seq: int) -> PeerPacket | None:
@@ -79,7 +97,7 @@ class FlightStackProcess:
         s = cfgs.sitl
         self.link = ZenohPeerLink(self.vehicle_id, zenoh_config(cfgs, self.vehicle_id, lockstep=True))
         self.link.on_peer_lost = self._peer_lost
-        self.timed_link = TimedLink(self.link)
+        self.peer = DeferredLink(self.link)
         # vehicle 1 flies the scenario's mission through its commander (hold, take-off, land, formation
         # commands, and in real-time mode offboard setpoints); vehicle 2 never sees a reference
         self.commander = (
@@ -87,7 +105,7 @@ class FlightStackProcess:
             if self.vehicle_id == 1
             else None
         )
-        self.fs = FlightStack(self.vehicle_id, cfgs.vehicle, cfgs.gains, self.timed_link, self.commander, ude_enabled)
+        self.fs = FlightStack(self.vehicle_id, cfgs.vehicle, cfgs.gains, self.peer, self.commander, ude_enabled)
         self.params = ParamTable(cfgs.gains, self.vehicle_id, form_l_range_m=cfgs.vehicle.formation_size_bounds_m)
         if params_file is not None:  # QGroundControl .params file, checked as a whole before anything applies
             self.fs.apply_gains(self.params.load(params_file))
@@ -190,6 +208,10 @@ class FlightStackProcess:
         self._events.append((hil.mavlink.MAV_SEVERITY_CRITICAL, f"Peer vehicle {3 - self.vehicle_id} lost"))
 
     def connect(self) -> None:
+        """Compile the kernels, wait for the peer on Zenoh, connect to the plant and say hello (HEARTBEAT):
+        the plant starts the lockstep once both stacks have, so their start-up is not its first step."""
+        self.fs.compile_kernels()
+        laws.body_to_ned(self.meas.euler_rad, self._vel_b, np.zeros(3))  # _tick's own kernel
         s = self.cfgs.sitl
         if not self.link.wait_for_peer(s.peer_wait_s):
             raise ConnectionError(f"vehicle {3 - self.vehicle_id} did not appear on Zenoh within {s.peer_wait_s} s")
@@ -230,15 +252,18 @@ class FlightStackProcess:
                     continue
                 t0 = time.perf_counter()
                 motors = self._tick(m)
-                out = [hil.actuator_controls(int(m.time_usec), motors, armed=self.armed)]
+                out = self.stream.frames
+                out.reset()
+                out.actuator_controls(int(m.time_usec), motors, armed=self.armed)
                 if int(m.time_usec) - last_hb_us >= HEARTBEAT_PERIOD_US:
-                    out.append(hil.heartbeat(armed=True))
+                    out.append_message(hil.heartbeat(armed=True))
                     last_hb_us = int(m.time_usec)
                 try:
-                    self.stream.send_many(out)
+                    self.stream.send_frames(out)
                 except OSError:  # the plant has gone: the run is over (or the launcher reports why)
                     self.stream.closed = True
                     break
+                self._after_answer()
                 if (self.ticks - 1) % log_every == 0 and row < n_rows:
                     self.fs.log_row(rows[row])
                     row += 1
@@ -269,10 +294,10 @@ class FlightStackProcess:
                 "hil_wait": self.stream.t_wait_s,
                 "hil_parse": self.stream.t_parse_s,
                 "hil_encode_send": self.stream.t_send_s,
-                "flightstack_step_incl_zenoh": self.t_step_s,
-                "gcs_and_api_links": self.t_gcs_s,
-                "zenoh_publish": self.timed_link.t_publish_s,
-                "zenoh_receive": self.timed_link.t_receive_s,
+                "flightstack_step_incl_peer_receive": self.t_step_s,
+                "gcs_and_api_links_after_answer": self.t_gcs_s,
+                "zenoh_publish_after_answer": self.peer.t_publish_s,
+                "zenoh_receive": self.peer.t_receive_s,
             },
         }
         (self.out_dir / f"vehicle{self.vehicle_id}_stats.json").write_text(json.dumps(stats, indent=2))
@@ -307,22 +332,28 @@ class FlightStackProcess:
         meas.omega_b_rad_s[:] = (m.rollspeed, m.pitchspeed, m.yawspeed)  # type: ignore[attr-defined]
         if not self._started:
             self.fs.reset(meas)
+            self.peer.flush()  # the tick -1 packet: the peer's tick 0 needs it, not its tick 1
             self._started = True
-        # ground stations first, so a parameter change takes effect on this very tick
-        if self.ticks % self.gcs_every == 0:  # the MAVLink module's own, slower rate (like PX4's)
-            t0 = time.perf_counter()
-            for link in (self.gcs, self.api):
-                link.armed = self.armed
-                link.update_state(meas)
-                link.service(meas.t_s)
-            self.t_gcs_s += time.perf_counter() - t0
-        while self._events:
-            self.gcs.statustext(*self._events.pop(0))
         self.ticks += 1
         t0 = time.perf_counter()
         motors = self.fs.step(meas)
         self.t_step_s += time.perf_counter() - t0
         return motors
+
+    def _after_answer(self) -> None:
+        """What the plant need not wait for: the peer packet's put and, at their own slower rate (like
+        PX4's MAVLink module), the ground-station links. A parameter or command they bring in takes
+        effect from the next tick on."""
+        self.peer.flush()
+        if (self.ticks - 1) % self.gcs_every == 0:
+            t0 = time.perf_counter()
+            for link in (self.gcs, self.api):
+                link.armed = self.armed
+                link.update_state(self.meas)
+                link.service(self.meas.t_s)
+            self.t_gcs_s += time.perf_counter() - t0
+        while self._events:
+            self.gcs.statustext(*self._events.pop(0))
 
     def close(self) -> None:
         if self.stream is not None:

@@ -12,15 +12,16 @@ from collections.abc import Callable
 
 import numpy as np
 
-from flightstack.peer import InProcessPeerBus
-from flightstack.trajectory import mission_trajectory
+from flightstack.peer import InProcessPeerBus, InProcessPeerLink
+from flightstack.trajectory import Trajectory, mission_trajectory
 from flightstack.vehicle import FlightStack, Measurements
 from ground.config import Gains, VehicleParams
 from ground.disturbances import whole_ticks
 from ground.log_rows import PLANT_ROW, STACK_ROW
 from ground.scenario import Scenario
 from sim_plant.disturbed_plant import build_plant
-from sim_plant.plant import PlantFault
+from sim_plant.plant import FAULT_REASONS, PlantFault
+from ycable.harness import sim_loop
 from ycable.outputs.result import RunInfo, RunResult, build_result
 
 
@@ -29,6 +30,9 @@ def _ticks_ratio(fast: float, slow: float, what: str) -> int:
     if abs(r - round(r)) > 1e-9 or round(r) < 1:
         raise ValueError(f"{what}: {fast:g} Hz is not a multiple of {slow:g} Hz")
     return int(round(r))
+
+
+_kernels_loaded = False  # whether this process has loaded the compiled loop's kernels
 
 
 class Simulation:
@@ -76,7 +80,14 @@ class Simulation:
         self.disturbed.estimate(i, m.pos_ned_m, m.vel_ned_m_s, m.euler_rad, m.omega_b_rad_s)
         return m
 
-    def run(self, progress: Callable[[float], None] | None = None) -> RunResult:
+    def run(self, progress: Callable[[float], None] | None = None, compiled: bool = True) -> RunResult:
+        """Run the scenario; ``progress`` is told the share done about every 1 %.
+
+        ``compiled``: the tick loop as one compiled function (:mod:`ycable.harness.sim_loop`), made of the
+        same compiled calls as the per-tick Python loop (``compiled=False``: each stack's ``FlightStack.step``,
+        the plant's ``step``, as the SITL processes call them), which stays the reference; the two runs are
+        bit-identical. A harness the compiled loop does not cover (a stack given a lag-aware autopilot model,
+        a peer link that is not this bus) runs the per-tick loop."""
         sc = self.scenario
         n_ticks = int(round(sc.duration_s * self.gains.attitude_hz))
         n_log = n_ticks // self.log_every + 1
@@ -84,16 +95,47 @@ class Simulation:
         stack_rows = [np.full((n_log, STACK_ROW), np.nan) for _ in self.stacks]
         for i, fs in enumerate(self.stacks):
             fs.reset(self.measure(i))
-        row = 0
-        fault: str | None = None
         release_tick = None if sc.release_s is None else int(round(sc.release_s * self.gains.attitude_hz))
+        use_compiled = compiled and self._compiled_loop_applies()
+        if use_compiled:
+            self._load_kernels()
         wall0 = time.perf_counter()
         progress_every = max(1, n_ticks // 100)
+        if use_compiled:
+            row, fault = self._run_compiled(n_ticks, plant_rows, stack_rows, release_tick, progress, progress_every)
+        else:
+            row, fault = self._run_per_tick(n_ticks, plant_rows, stack_rows, release_tick, progress, progress_every)
+        wall = time.perf_counter() - wall0
+        return self._result(plant_rows[:row], [r[:row] for r in stack_rows], wall, fault)
+
+    def _load_kernels(self) -> None:
+        """Compile the loop's kernels, or load them from numba's cache, before the timed loop (once per
+        process): a one-tick run of a copy of this harness, its own plant, stacks and bus (this run's state
+        is untouched). Loading them is start-up; the loop's wall time is the run's."""
+        global _kernels_loaded
+        if _kernels_loaded:
+            return
+        _kernels_loaded = True
+        one_tick = self.scenario.with_duration(1.0 / self.gains.attitude_hz)
+        Simulation(one_tick, self.vehicle, self.gains, self.stacks[0].ude_enabled).run(compiled=True)
+
+    def _run_per_tick(
+        self,
+        n_ticks: int,
+        plant_rows: np.ndarray,
+        stack_rows: list[np.ndarray],
+        release_tick: int | None,
+        progress: Callable[[float], None] | None,
+        progress_every: int,
+    ) -> tuple[int, str | None]:
+        """The tick loop in Python, each stack's FlightStack.step as the SITL calls it (the reference);
+        returns (log rows written, plant fault)."""
+        row = 0
         for tick in range(n_ticks + 1):
             for i, fs in enumerate(self.stacks):
                 motors = fs.step(self.measure(i))
                 self.plant.set_motor_commands(i, motors)
-            if tick % self.log_every == 0 and row < n_log:
+            if tick % self.log_every == 0 and row < plant_rows.shape[0]:
                 self.plant.log_row(plant_rows[row])
                 for fs, rows in zip(self.stacks, stack_rows, strict=True):
                     fs.log_row(rows[row])
@@ -105,11 +147,75 @@ class Simulation:
             try:
                 self.plant.step(self.substeps)
             except PlantFault as exc:
-                fault = str(exc)
-                break
+                return row, str(exc)
             if progress is not None and tick % progress_every == 0:
                 progress(tick / n_ticks)
-        wall = time.perf_counter() - wall0
+        return row, None
+
+    def _compiled_loop_applies(self) -> bool:
+        """Whether the compiled loop covers this harness: the in-process stacks as built here (this bus,
+        vehicle 1 on its Trajectory, no autopilot model, the in-process packets' zero status and frame)."""
+        for fs in self.stacks:
+            pkt = fs.packet
+            if not (isinstance(fs.peer, InProcessPeerLink) and fs.peer.bus is self.bus) or fs.response is not None:
+                return False
+            if pkt.status or pkt.frame_kind or pkt.frame_origin.any() or pkt.frame_accuracy_m.any():
+                return False
+        return isinstance(self.stacks[0].trajectory, Trajectory)
+
+    def _run_compiled(
+        self,
+        n_ticks: int,
+        plant_rows: np.ndarray,
+        stack_rows: list[np.ndarray],
+        release_tick: int | None,
+        progress: Callable[[float], None] | None,
+        progress_every: int,
+    ) -> tuple[int, str | None]:
+        """The tick loop through sim_loop.run_ticks, chunk by chunk; returns (log rows written, plant fault)."""
+        p, dp, bus, traj = self.plant, self.disturbed, self.bus, self.trajectory
+        ctl = np.zeros(sim_loop.K_SIZE, dtype=np.int64)
+        ctl[sim_loop.K_N_TICKS], ctl[sim_loop.K_N_LOG] = n_ticks, plant_rows.shape[0]
+        ctl[sim_loop.K_LOG_EVERY], ctl[sim_loop.K_SUBSTEPS] = self.log_every, self.substeps
+        ctl[sim_loop.K_RELEASE_TICK] = -1 if release_tick is None else release_tick
+        ctl[sim_loop.K_PROGRESS_EVERY] = 0 if progress is None else progress_every
+        stacks = [(fs._s, fs._p, fs._n) for fs in self.stacks]
+        traj_arrays = (traj._initial, traj._table, float(traj.spec.orbit_radius_m), traj.out, np.zeros((5, 3)))
+        plant = (p.y, p.w_cmd, p.prm, p.diag, p._cmd_ring, p._w_applied, p.clock, p.accum)
+        errors = dp.measurement is not None
+        me = [m.arrays() for m in dp.measurement] if dp.measurement is not None else [sim_loop.no_errors()] * 2
+        bus_arrays = (bus.slots_f, bus.slots_i, bus.draws, bus.draw_next, bus.lost_counts)
+        meas, event_t = np.zeros((2, 12)), np.zeros(1)
+        wind_block = np.zeros((1, 3))
+        while True:
+            tick = int(ctl[sim_loop.K_TICK])
+            if p.wind is not None and tick < n_ticks:  # the blocks of draws the next ticks read
+                wind_block, ctl[sim_loop.K_WIND_K0] = p.wind.block(p.ticks)
+            if dp.measurement is not None:
+                for m in dp.measurement:
+                    m.draw_block(p.ticks)
+                ctl[sim_loop.K_MEAS_K0] = dp.measurement[0].block_start
+            bus.refill_draws()
+            sim_loop.run_ticks(
+                ctl, stacks[0], stacks[1], traj_arrays, plant, p.dt_s, p._w_max, p._ideal, wind_block,
+                p.wind is not None, meas, errors, dp._truth, me[0], me[1], bus_arrays, bus.delay,
+                float(bus.loss), plant_rows, stack_rows[0], stack_rows[1], event_t,
+            )  # fmt: skip
+            reason = int(ctl[sim_loop.K_REASON])
+            if reason & sim_loop.R_EVENTS:
+                for i, fs in enumerate(self.stacks):
+                    fs._log_events(int(ctl[sim_loop.K_EVENTS1 + i]), float(event_t[0]))
+            if reason & sim_loop.R_FAULT:
+                return int(ctl[sim_loop.K_ROW]), str(PlantFault(FAULT_REASONS[int(ctl[sim_loop.K_STATUS])], p.t_s))
+            if reason & sim_loop.R_DONE:
+                return int(ctl[sim_loop.K_ROW]), None
+            if reason & sim_loop.R_PROGRESS and progress is not None:
+                progress((int(ctl[sim_loop.K_TICK]) - 1) / n_ticks)
+
+    def _result(
+        self, plant_rows: np.ndarray, stack_rows: list[np.ndarray], wall: float, fault: str | None
+    ) -> RunResult:
+        sc = self.scenario
         p = self.plant
         info = RunInfo(
             scenario=sc,
@@ -126,4 +232,4 @@ class Simulation:
             extra={"plant_fault": fault},
             limit_ticks=self.stacks[0].limits.add(self.stacks[1].limits).as_dict(),
         )
-        return build_result(plant_rows[:row], [r[:row] for r in stack_rows], info)
+        return build_result(plant_rows, stack_rows, info)
