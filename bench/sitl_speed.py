@@ -1,6 +1,6 @@
 """Lockstep real-time factor of the three-process SITL (scenario 4, default rates) and where a step goes.
 
-Usage: .venv/bin/python bench/sitl_speed.py [--duration S] [--scenario NAME]
+Usage: .venv/bin/python bench/sitl_speed.py [--duration S] [--scenario NAME] [--hil-transport tcp|unix]
 Runs `ycable sitl` once (plant + two flight-stack processes, MAVLink over TCP, Zenoh between the
 stacks) and prints the real-time factor of the lockstep loop and the per-step time of each part, as
 each process measured it (perf_counter around each part; waiting is time blocked for the others).
@@ -20,10 +20,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--scenario", default="scenario4")
+    ap.add_argument("--hil-transport", choices=("tcp", "unix"), default=None, help="default: configs/sitl.toml's")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
-        res = run_sitl(args.scenario, out, duration_s=args.duration)
+        res = run_sitl(args.scenario, out, duration_s=args.duration, hil_transport=args.hil_transport)
         s = res.summary
         plant = json.loads((out / "plant_stats.json").read_text())
         stacks = [json.loads((out / f"vehicle{i}_stats.json").read_text()) for i in (1, 2)]

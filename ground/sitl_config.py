@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -9,6 +10,11 @@ from ground.config_file import CONFIG_DIR, ConfigError, Table, read_toml
 from ground.signing_key import signing_key_path
 
 ZENOH_MODES = ("peer", "client")
+HIL_TRANSPORTS = ("tcp", "unix")  # [hil] transport: PX4's TCP (the default), or a local Unix stream socket
+HIL_TRANSPORT_HELP = (
+    "the lockstep's HIL link: tcp (PX4's simulator interface, the default of configs/sitl.toml) or unix (a "
+    "local Unix stream socket, faster; our own flight stacks only)"
+)
 # The telemetry streams a flight stack's ground-station and API links offer (MAVLink message names;
 # mavlink_bridge.gcs builds them). Named here so that a config's stream table is checked on load.
 GCS_STREAMS = (
@@ -21,6 +27,7 @@ GCS_STREAMS = (
 class SitlConfig:
     hil_host: str = "127.0.0.1"
     hil_ports: tuple[int, int] = (4560, 4561)
+    hil_transport: str = "tcp"  # HIL_TRANSPORTS
     ground_truth_rate_hz: float = 50.0
     connect_timeout_s: float = 30.0
     lockstep_timeout_s: float = 10.0
@@ -43,6 +50,26 @@ class SitlConfig:
     release_hook_vehicle: int = 1  # vehicle mode: whose gripper output opens the Y cable's hook
     signing_key_file: str = ""  # MAVLink signing on every link of the run ("" = off); checked on load
     zenoh_tls_dir: str = ""  # the formation's certificates (`ycable certs`): mutual TLS + access control
+
+    def hil_address(self, instance: int) -> tuple[socket.AddressFamily, str | tuple[str, int]]:
+        """(family, address) of vehicle ``instance``'s HIL endpoint: TCP host:port, or a Unix socket in the
+        abstract namespace named after the port (no file to clean up; the port keeps parallel runs apart)."""
+        port = self.hil_ports[instance]
+        if self.hil_transport == "unix":
+            return socket.AF_UNIX, f"\0ycable-hil-{port}"
+        return socket.AF_INET6 if ":" in self.hil_host else socket.AF_INET, (self.hil_host, port)
+
+    def hil_endpoint(self, instance: int) -> str:
+        """Vehicle ``instance``'s HIL endpoint for messages: tcp:host:port or unix:@ycable-hil-port."""
+        family, address = self.hil_address(instance)
+        if family == socket.AF_UNIX:
+            return f"unix:@{str(address)[1:]}"
+        return f"tcp:{self.hil_host}:{self.hil_ports[instance]}"
+
+    def with_hil_transport(self, transport: str) -> SitlConfig:
+        if transport not in HIL_TRANSPORTS:
+            raise ValueError(f"HIL transport must be one of {HIL_TRANSPORTS}, not {transport!r}")
+        return replace(self, hil_transport=transport)
 
     def with_ports(self, hil: tuple[int, int], zenoh: tuple[int, int]) -> SitlConfig:
         return replace(self, hil_ports=hil, zenoh_ports=zenoh)
@@ -108,6 +135,7 @@ def load_sitl(path: str | Path | None = None) -> SitlConfig:
         t.done()
     cfg = SitlConfig(
         hil_host=hil.string("host"),
+        hil_transport=hil.string("transport", "tcp", choices=HIL_TRANSPORTS),
         hil_ports=(hil_base, hil_base + 1),
         ground_truth_rate_hz=hil.number("ground_truth_rate_hz", gt=0),
         connect_timeout_s=hil.number("connect_timeout_s", gt=0),

@@ -52,7 +52,7 @@ def euler_from_quat(q: tuple[float, float, float, float] | list[float], out: np.
 class MavlinkStream:
     """One MAVLink v2 connection over a connected TCP socket: packing, parsing, counters, tlog.
 
-    Received bytes go through a :class:`~mavlink_bridge.hil_codec.FrameParser`: the four lockstep messages
+    Received bytes go through a :class:`~mavlink_bridge.hil_codec.FrameParser`: the five lockstep messages
     are decoded by it, everything else by pymavlink's robust parser, with pymavlink's results. Garbage in
     the byte stream is skipped and counted in ``bad_data``; a message of an unexpected type is the
     caller's to count. ``frames`` is the stream's encoder for a lockstep step (:meth:`send_frames`).
@@ -67,7 +67,8 @@ class MavlinkStream:
         clock_us: Callable[[], int] | None = None,
     ) -> None:
         self.sock = sock
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if sock.family in (socket.AF_INET, socket.AF_INET6):  # TCP; a Unix stream socket has no Nagle
+            self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
         self.mav.robust_parsing = True
         self.parser = FrameParser(self.mav)

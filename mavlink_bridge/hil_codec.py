@@ -1,8 +1,9 @@
-"""A specialised MAVLink 2 codec for the four messages of every lockstep step (PX4's simulator interface).
+"""A specialised MAVLink 2 codec for the messages of every lockstep step (PX4's simulator interface).
 
-Every 4 ms step the plant sends HIL_SENSOR, ODOMETRY and now and then HIL_STATE_QUATERNION to each flight
-stack, and each flight stack answers HIL_ACTUATOR_CONTROLS. Built and packed as pymavlink message objects
-and parsed by pymavlink's ``parse_buffer`` these cost 10-20 us apiece; here:
+Every 4 ms step the plant sends HIL_SENSOR, ODOMETRY and, at the ground-truth rate, HIL_STATE_QUATERNION with
+five NAMED_VALUE_FLOATs of payload truth to each flight stack, and each flight stack answers
+HIL_ACTUATOR_CONTROLS. Built and packed as pymavlink message objects and parsed by pymavlink's
+``parse_buffer`` these cost 8-20 us apiece; here:
 
 * :class:`HilFrames` encodes them with precompiled :class:`struct.Struct` objects straight into one
   preallocated buffer: the bytes are exactly those of pymavlink's ``msg.pack(mav)`` (unsigned MAVLink 2,
@@ -10,10 +11,11 @@ and parsed by pymavlink's ``parse_buffer`` these cost 10-20 us apiece; here:
   ``mav`` used and advanced as :class:`mavlink_bridge.hil.MavlinkStream` does. Any other message is packed
   by pymavlink into the same buffer (the cold path), so one step is one ``sendall``.
 * :class:`FrameParser` splits a TCP byte stream into frames exactly as pymavlink's robust parser does and
-  decodes an unsigned, CRC-checked frame of the four messages itself into a light :class:`HotMessage` (the
-  attribute names and values of pymavlink's decoded message). Everything else - garbage, other messages,
-  MAVLink 1, signed frames, bad CRCs, unknown ids - is handed, one framing unit at a time, to the
-  stream's own pymavlink parser, which therefore returns what it returns today.
+  decodes an unsigned, CRC-checked frame of these five messages itself into a light :class:`HotMessage` (the
+  attribute names and values of pymavlink's decoded message, a char array as pymavlink's ``str``).
+  Everything else - garbage, other messages, MAVLink 1, signed frames, bad CRCs, unknown ids - is handed,
+  one framing unit at a time, to the stream's own pymavlink parser, which therefore returns what it returns
+  today.
 
 Wire facts (message ids, CRC_EXTRA, field order, array lengths, struct formats) are read from pymavlink's
 message classes; the value semantics of the encoders (units, clamps, constants) are those of the builder
@@ -125,6 +127,7 @@ class _Wire:
     light: type[HotMessage]
     scalars: tuple[tuple[Any, int], ...]  # (slot setter, index in the unpacked payload)
     arrays: tuple[tuple[Any, int, int], ...]  # (slot setter, first index, end index)
+    strings: tuple[tuple[Any, int], ...]  # char arrays: (slot setter, index of their bytes in the unpacked payload)
 
 
 def _light_class(cls: type[mavlink.MAVLink_message]) -> type[HotMessage]:
@@ -146,21 +149,22 @@ def _wire(cls: type[mavlink.MAVLink_message], ordered_fieldnames: Sequence[str])
     if list(cls.ordered_fieldnames) != list(ordered_fieldnames):
         raise RuntimeError(f"pymavlink's {cls.msgname} wire order changed: {cls.ordered_fieldnames}; update hil_codec")
     payload = struct.Struct(cls.unpacker.format)
-    if "s" in payload.format:
-        raise RuntimeError(f"{cls.msgname}: char arrays are not supported by hil_codec")  # pymavlink strips them
+    zeros = payload.unpack(bytes(payload.size))
     light = _light_class(cls)
-    scalars, arrays, index = [], [], 0
+    scalars, arrays, strings, index = [], [], [], 0
     for name, n in zip(cls.ordered_fieldnames, cls.lengths, strict=True):  # pymavlink's decode: L == 1 is a scalar
         setter = light.__dict__[name].__set__
-        if n == 1:
+        if n == 1 and isinstance(zeros[index], bytes):  # a char array: one "Ns" item, a str once decoded
+            strings.append((setter, index))
+        elif n == 1:
             scalars.append((setter, index))
         else:
             arrays.append((setter, index, index + n))
         index += n
-    if index != len(payload.unpack(bytes(payload.size))):
+    if index != len(zeros):
         raise RuntimeError(f"{cls.msgname}: field lengths do not add up to its struct format")
     return _Wire(cls.id, cls.id & 0xFFFF, cls.id >> 16, bytes([cls.crc_extra]), payload, payload.size, light,
-                 tuple(scalars), tuple(arrays))  # fmt: skip
+                 tuple(scalars), tuple(arrays), tuple(strings))  # fmt: skip
 
 
 _SENSOR = _wire(
@@ -179,8 +183,10 @@ _STATE = _wire(
      "vz", "ind_airspeed", "true_airspeed", "xacc", "yacc", "zacc"],
 )  # fmt: skip
 _CONTROLS = _wire(mavlink.MAVLink_hil_actuator_controls_message, ["time_usec", "flags", "controls", "mode"])
-HOT_MESSAGE_IDS = frozenset(w.msgid for w in (_SENSOR, _ODOMETRY, _STATE, _CONTROLS))
-_HOT_BY_ID = {w.msgid: w for w in (_SENSOR, _ODOMETRY, _STATE, _CONTROLS)}
+_NAMED_VALUE = _wire(mavlink.MAVLink_named_value_float_message, ["time_boot_ms", "value", "name"])
+_HOT = (_SENSOR, _ODOMETRY, _STATE, _CONTROLS, _NAMED_VALUE)
+HOT_MESSAGE_IDS = frozenset(w.msgid for w in _HOT)
+_HOT_BY_ID = {w.msgid: w for w in _HOT}
 
 
 def _split_payload(
@@ -209,6 +215,12 @@ _ODOMETRY_HEAD, _ODOMETRY_TAIL = _split_payload(
 _UNUSED_CONTROLS = (0.0,) * 12  # controls[4..15]
 _ZEROS = bytes(256)  # padding of truncated payloads (a payload is at most 255 bytes)
 _FLOAT64 = np.dtype(np.float64)  # numpy's one native float64 descriptor: other float64 arrays take the slow path
+
+
+def _c_string(raw: bytes) -> str:
+    """A char array's field value as pymavlink 2.4.50 decodes it: its trailing NULs stripped (``decode``), then
+    up to the first NUL, ASCII with U+FFFD for every other byte (the message's constructor)."""
+    return raw.split(b"\x00", 1)[0].decode("ascii", "replace")
 
 
 def _floats(values: Any) -> list[float]:
@@ -264,7 +276,7 @@ def hil_state_quaternion_fields(
 
 
 class HilFrames:
-    """One lockstep step's outgoing frames in one preallocated buffer: the four hot messages encoded here,
+    """One lockstep step's outgoing frames in one preallocated buffer: the five hot messages encoded here,
     anything else packed by pymavlink, each with the next sequence number of ``mav``.
 
     Per step: :meth:`reset`, append the messages in sending order, then send :meth:`view` (valid until the
@@ -350,9 +362,19 @@ class HilFrames:
                                     *_UNUSED_CONTROLS, mode)  # fmt: skip
         self._seal(_CONTROLS, start)
 
+    def named_value(self, time_boot_ms: int, name: str, value: float) -> None:
+        """NAMED_VALUE_FLOAT, the plant's payload truth: ``name`` encoded (UTF-8) into char[10], NUL-padded or cut
+        to 10 bytes as pymavlink packs it, ``value`` as a float32 (beyond float32's range raises OverflowError,
+        as pymavlink's pack does); ``time_boot_ms`` a uint32."""
+        raw = name.encode()
+        number = float(value)  # in the builder's order: a bad name fails before a bad value
+        start = self._reserve(_NAMED_VALUE)
+        _NAMED_VALUE.payload.pack_into(self._buf, start + HEADER_LEN_V2, time_boot_ms, number, raw)
+        self._seal(_NAMED_VALUE, start)
+
     # -- the cold path ---------------------------------------------------------------------------------------------
     def append_message(self, msg: mavlink.MAVLink_message) -> None:
-        """Any other message, packed by pymavlink (STATUSTEXT, NAMED_VALUE_FLOAT, HEARTBEAT, ...)."""
+        """Any other message, packed by pymavlink (STATUSTEXT, HEARTBEAT, COMMAND_ACK, ...)."""
         packet = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         start = self._end
@@ -383,9 +405,9 @@ class HilFrames:
         least one), write the header with the next sequence number, append the CRC."""
         buf = self._buf
         end = start + HEADER_LEN_V2 + wire.size
-        shortest = start + HEADER_LEN_V2 + 1
-        while end > shortest and buf[end - 1] == 0:
-            end -= 1
+        if buf[end - 1] == 0:  # one rstrip, not a loop per byte (a short NAMED_VALUE_FLOAT name ends in 9 NULs)
+            shortest = start + HEADER_LEN_V2 + 1
+            end = shortest + len(buf[shortest:end].rstrip(b"\x00"))
         mav = self.mav
         seq = mav.seq
         _HEADER_V2.pack_into(buf, start, MARKER_V2, end - start - HEADER_LEN_V2, 0, 0, seq, mav.srcSystem,
@@ -415,7 +437,7 @@ def _unit_end(buf: bytes, start: int, n: int) -> int | None:
 
 
 class FrameParser:
-    """A TCP stream's MAVLink messages, in stream order: the four hot messages decoded here, the rest by pymavlink.
+    """A TCP stream's MAVLink messages, in stream order: the five hot messages decoded here, the rest by pymavlink.
 
     The bytes are cut into units exactly as pymavlink's robust parser cuts its buffer: a run of bytes up to
     the next 0xFD/0xFE (or the end of what has arrived) is garbage, one BAD_DATA; a unit starting with a
@@ -491,5 +513,7 @@ class FrameParser:
             setter(msg, values[index])
         for setter, first_index, end_index in wire.arrays:
             setter(msg, list(values[first_index:end_index]))
+        for setter, index in wire.strings:
+            setter(msg, _c_string(values[index]))
         self.mav.total_packets_received += 1
         return msg

@@ -104,6 +104,8 @@ class Px4PlantServer(PlantServer):
         speed: float = 1.0,
         mocap: MocapConfig | None = None,
     ) -> None:
+        if sitl.hil_transport != "tcp":
+            raise ValueError(f"PX4 connects to its simulator over TCP only; [hil] transport is {sitl.hil_transport!r}")
         super().__init__(scenario, vehicle, gains, sitl, out_dir, realtime=True, speed=speed)
         self.px4 = px4
         self.max_duration_s = max_duration_s

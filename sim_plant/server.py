@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import selectors
 import socket
 import time
@@ -26,6 +27,7 @@ from ground.scenario import Scenario
 from ground.sitl_config import SitlConfig
 from mavlink_bridge import hil
 from mavlink_bridge.hil import MavlinkStream
+from mavlink_bridge.hil_codec import HilFrames
 from sim_plant.disturbed_plant import build_plant
 from sim_plant.plant import PlantFault
 
@@ -48,6 +50,8 @@ class VehicleLink:
     lost: bool = False
     answered_us: int = -1
     rejected: int = 0  # actuator messages that are stale, malformed or from a non-owner
+    # the motor commands of each accepted answer, reused (Plant.set_motor_commands copies them into the plant)
+    commands: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
 
 class PlantServer:
@@ -83,7 +87,7 @@ class PlantServer:
         self.disturbed = build_plant(scenario, vehicle, gains.attitude_hz, scenario.plant_rate_hz)
         self.plant = self.disturbed.plant
         self.sel = selectors.DefaultSelector()
-        self.links = [VehicleLink(i, self._listen(sitl.hil_host, port)) for i, port in enumerate(sitl.hil_ports)]
+        self.links = [VehicleLink(i, self._listen(i)) for i in range(len(sitl.hil_ports))]
         self.fault: str | None = None
         self.release_t_s: float | None = None
         self._event: tuple[int, str] | None = None  # a STATUSTEXT for the stacks with the next sensors
@@ -95,13 +99,15 @@ class PlantServer:
         self._rot = np.zeros((3, 3))
 
     # -- sockets ----------------------------------------------------------------------------------
-    def _listen(self, host: str, port: int) -> socket.socket:
-        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        s.bind((host, port))
+    def _listen(self, instance: int) -> socket.socket:
+        family, address = self.sitl.hil_address(instance)
+        s = socket.socket(family, socket.SOCK_STREAM)
+        if family != socket.AF_UNIX:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(address)
         s.listen(4)
         s.setblocking(False)
-        log.info("HIL endpoint listening on tcp:%s:%d", host, port)
+        log.info("HIL endpoint listening on %s", self.sitl.hil_endpoint(instance))
         return s
 
     def _accept(self, link: VehicleLink) -> None:
@@ -114,7 +120,9 @@ class PlantServer:
         else:
             link.others.append(stream)
         self.sel.register(conn, selectors.EVENT_READ, (link, stream))
-        log.info("vehicle %d: HIL connection from %s:%d", link.index + 1, *addr)
+        log.info(
+            "vehicle %d: HIL connection from %s", link.index + 1, ":".join(map(str, addr)) if addr else "a local peer"
+        )
 
     def _clock_us(self) -> int:
         return int(round(self.plant.t_s * 1e6))
@@ -158,12 +166,17 @@ class PlantServer:
         if mtype != "HIL_ACTUATOR_CONTROLS":
             return
         t_us = int(m.time_usec)  # type: ignore[attr-defined]
-        controls = np.asarray(m.controls[:4], dtype=float)  # type: ignore[attr-defined]
-        if t_us != self._clock_us() or not np.isfinite(controls).all():
+        c0, c1, c2, c3 = m.controls[:4]  # type: ignore[attr-defined]
+        finite = math.isfinite(c0) and math.isfinite(c1) and math.isfinite(c2) and math.isfinite(c3)
+        if t_us != self._clock_us() or not finite:  # stale or not finite (even when disarmed): rejected, counted
             link.rejected += 1
             return
-        armed = bool(m.mode & hil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)  # type: ignore[attr-defined]
-        self.plant.set_motor_commands(link.index, controls if armed else np.zeros(4))
+        commands = link.commands  # no array per answer: set_motor_commands copies the four values
+        if m.mode & hil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED:  # type: ignore[attr-defined]
+            commands[0], commands[1], commands[2], commands[3] = c0, c1, c2, c3
+        else:
+            commands[0] = commands[1] = commands[2] = commands[3] = 0.0
+        self.plant.set_motor_commands(link.index, commands)
         link.answered_us = t_us
 
     def _gripper(self, link: VehicleLink, stream: MavlinkStream, m: object) -> None:
@@ -218,25 +231,23 @@ class PlantServer:
             frames.hil_sensor(t_us, acc_b, om)
             if k % self.gt_every == 0 or self._truth_now:
                 frames.hil_state_quaternion(t_us, t_pos, t_eul, t_om, t_vel, acc_b)
-                for truth in self._payload_truth(t_us):
-                    frames.append_message(truth)
+                self._payload_truth(frames, t_us)
             frames.odometry(t_us, pos, eul, vel_b, om)
             try:
                 link.stream.send_frames(frames)
             except OSError:
                 link.lost = True
 
-    def _payload_truth(self, t_us: int) -> list[object]:
-        """Ground truth of the formation for the stacks to relay to ground stations (NAMED_VALUE_FLOAT)."""
+    def _payload_truth(self, frames: HilFrames, t_us: int) -> None:
+        """Ground truth of the formation for the stacks to relay to ground stations: five NAMED_VALUE_FLOATs
+        encoded into ``frames`` (the bytes of ``hil.named_value(...)`` packed by pymavlink, without its cost)."""
         p = self.plant
         ms = t_us // 1000
-        return [
-            hil.named_value(ms, "L", p.formation_size_m),
-            hil.named_value(ms, "ALPHA", p.alpha),
-            hil.named_value(ms, "BETA", p.beta),
-            hil.named_value(ms, "TENSION", p.tension_n),
-            hil.named_value(ms, hil.RELEASED_NAME, 1.0 if p.released else 0.0),
-        ]
+        frames.named_value(ms, "L", p.formation_size_m)
+        frames.named_value(ms, "ALPHA", p.alpha)
+        frames.named_value(ms, "BETA", p.beta)
+        frames.named_value(ms, "TENSION", p.tension_n)
+        frames.named_value(ms, hil.RELEASED_NAME, 1.0 if p.released else 0.0)
 
     def run(self) -> dict[str, object]:
         """Lockstep until the scenario's end; returns the plant's statistics."""

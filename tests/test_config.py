@@ -12,6 +12,7 @@ import pytest
 from ground.config import Gains, VehicleParams, load_gains, load_vehicle
 from ground.config_file import CONFIG_DIR, ConfigError
 from ground.scenario import SCENARIO_DIR, Scenario, load_scenario
+from ground.sitl_config import load_sitl
 
 GAINS_TEXT = (CONFIG_DIR / "gains.toml").read_text()
 VEHICLE_TEXT = (CONFIG_DIR / "vehicle.toml").read_text()
@@ -149,6 +150,21 @@ def test_invalid_toml_is_config_error(tmp_path: Path) -> None:
     path = _write(tmp_path, "gains.toml", GAINS_TEXT + "\nthis is = = not toml\n")
     with pytest.raises(ConfigError, match=re.escape(str(path))):
         load_gains(path)
+
+
+def test_sitl_hil_transport_is_tcp_or_unix(tmp_path: Path) -> None:
+    """[hil] transport: "tcp" by default (a sitl.toml without the key still loads), "unix" accepted, anything
+    else a ConfigError naming the file and the key."""
+    text = (CONFIG_DIR / "sitl.toml").read_text()
+    assert load_sitl().hil_transport == "tcp"
+    without = _write(tmp_path, "without.toml", re.sub(r"(?m)^transport = .*$", "", text))
+    assert load_sitl(without).hil_transport == "tcp"
+    unix = _write(tmp_path, "unix.toml", re.sub(r'(?m)^transport = "tcp"', 'transport = "unix"', text))
+    sitl = load_sitl(unix)
+    assert sitl.hil_transport == "unix" and sitl.hil_address(1)[1] == f"\0ycable-hil-{sitl.hil_ports[1]}"
+    bad = _write(tmp_path, "bad.toml", re.sub(r'(?m)^transport = "tcp"', 'transport = "udp"', text))
+    with pytest.raises(ConfigError, match=rf"{re.escape(str(bad))}.*hil\.transport"):
+        load_sitl(bad)
 
 
 # ----------------------------------------------------------------------------------------------

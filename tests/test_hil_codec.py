@@ -4,7 +4,9 @@ Encoders: for random and edge inputs, each frame is byte for byte what the pymav
 :mod:`mavlink_bridge.hil` packs with the same sequence number and ids (or both raise the same error), and a
 fresh pymavlink parser decodes it. Parser: on random streams of hot frames, cold frames, MAVLink 1, signed
 and corrupted frames and garbage, cut into random chunks, :class:`FrameParser` returns chunk for chunk what
-pymavlink's robust ``parse_buffer`` returns, with the same field values, bytes and counters.
+pymavlink's robust ``parse_buffer`` returns, with the same field values, bytes and counters. The plant's use
+of the codec: its payload truth is the same bytes as before, and its actuator answers are taken or rejected
+as before.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import random
 import struct
 from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -24,14 +27,24 @@ from pymavlink.dialects.v20 import common as mavlink
 from ground.geodesy import geodetic_from_ned
 from ground.kinematics import quat_from_euler
 from mavlink_bridge import hil
-from mavlink_bridge.hil_codec import HOT_MESSAGE_IDS, FrameParser, HilFrames, HotMessage, hil_state_quaternion_fields
+from mavlink_bridge.hil_codec import (
+    HOT_MESSAGE_IDS,
+    MODE_ARMED,
+    MODE_DISARMED,
+    FrameParser,
+    HilFrames,
+    HotMessage,
+    hil_state_quaternion_fields,
+)
 from mavlink_bridge.tlog import TlogWriter
+from sim_plant.server import PlantServer, VehicleLink
 
 HOT_CLASSES = [
     mavlink.MAVLink_hil_sensor_message,
     mavlink.MAVLink_odometry_message,
     mavlink.MAVLink_hil_state_quaternion_message,
     mavlink.MAVLink_hil_actuator_controls_message,
+    mavlink.MAVLink_named_value_float_message,
 ]
 SIGNING_KEY = bytes(range(32))
 pytestmark = pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # numpy, on both sides
@@ -146,6 +159,56 @@ def test_actuator_controls_bytes_equal_pymavlink(t: int, motors: np.ndarray, arm
     assert_same_frame("actuator_controls", (t, motors, armed), *hdr)
 
 
+ascii_name = st.text(st.characters(min_codepoint=0, max_codepoint=127), min_size=1, max_size=10)
+names = (
+    ascii_name
+    | st.text(st.characters(min_codepoint=32, max_codepoint=126), min_size=10, max_size=10)  # exactly char[10]
+    | st.text(max_size=14)  # empty, longer than 10 bytes (cut), UTF-8 beyond ASCII
+)
+F32_EDGES = [0.0, -0.0, math.nan, -math.nan, math.inf, -math.inf, 3.4028234663852886e38, 3.4028235677973366e38,
+             3.5e38, 1e300, -1e300, 1.401298464324817e-45, 1e-46]  # fmt: skip
+nv_value = (anyfloat | st.sampled_from(F32_EDGES)).flatmap(
+    lambda v: st.sampled_from([v, np.float64(v)]) if math.isfinite(v) and abs(v) < 1e38 else st.just(v)
+)  # Python floats, numpy float64 too (the plant's values); beyond float32: both raise OverflowError
+time_ms = st.integers(min_value=0, max_value=2**32 - 1) | st.sampled_from([0, 2**32 - 1, 2**32, -1])  # out of range
+
+
+@settings(max_examples=1500, deadline=None)
+@given(time_ms, names, nv_value, ids)
+def test_named_value_bytes_equal_pymavlink(t: int, name: str, value: float, hdr: tuple) -> None:
+    """Same bytes (trailing zeros of a short name or zero value cut), or the same error for a time beyond uint32
+    or a value beyond float32."""
+    assert_same_frame("named_value", (t, name, value), *hdr)
+
+
+@settings(max_examples=1000, deadline=None)
+@given(time_ms.filter(lambda t: 0 <= t < 2**32), st.binary(max_size=12), anyfloat, ids)
+def test_named_value_decodes_like_pymavlink(t: int, raw: bytes, value: float, hdr: tuple) -> None:
+    """Any char[10] bytes (embedded and trailing NULs, bytes beyond ASCII, all 10 used) decode here, on the fast
+    path, to pymavlink's str and float; so do HilFrames' own frames."""
+    try:
+        msg = mavlink.MAVLink_named_value_float_message(t, raw, value)
+        frame = pymavlink_frame(msg, sender(*hdr))
+    except OverflowError:
+        return
+    frames = HilFrames(sender(*hdr))
+    frames.reset()
+    text = raw.decode("latin-1")
+    frames.named_value(t, text, value)
+    for wire in (frame, bytes(frames.view())):
+        rx = mavlink.MAVLink(None)
+        rx.robust_parsing = True
+        (ours,) = FrameParser(rx).feed(wire)
+        (theirs,) = mavlink.MAVLink(None).parse_buffer(wire)  # type: ignore[misc]
+        assert type(ours).__name__ == "HotNamedValueFloat"
+        assert_same_message(ours, theirs)
+        assert type(ours.name) is str and type(ours.value) is float
+        ours_dict, their_dict = ours.to_dict(), theirs.to_dict()
+        assert list(ours_dict) == list(their_dict) and same_value(list(ours_dict.values()), list(their_dict.values()))
+        assert str(ours) == str(theirs)
+    assert ours.name == text.encode()[:10].split(b"\x00")[0].decode("ascii", "replace")
+
+
 def hil_state_quaternion_as_it_was(t: int, pos_ned, euler, omega_b, vel_ned, acc_b, home=None) -> tuple:  # noqa: ANN001
     """The fields of mavlink_bridge.hil.hil_state_quaternion before its arithmetic moved to hil_codec (kept here,
     verbatim, so the shared helper and its float64 fast path are checked against the original numpy arithmetic)."""
@@ -194,7 +257,7 @@ EDGE_FLOATS = [0.0, -0.0, 1e-45, -1e-45, 3.4e38, -3.4e38, 1e39, math.nan, math.i
 @pytest.mark.parametrize("seq", [0, 254, 255])
 def test_edge_values_bytes_equal_pymavlink(v: float, seq: int) -> None:
     """Zeros (trailing bytes cut), negative zero, denormals, float32's limits and beyond, NaN, infinities, and
-    the sequence number's wrap, in every message."""
+    the sequence number's wrap, in every message (NAMED_VALUE_FLOAT with short, full and too long names)."""
     z3, v3 = np.zeros(3), np.full(3, v)
     for t in (0, 1, 2**64 - 1):
         assert_same_frame("hil_sensor", (t, v3, z3), seq)
@@ -208,6 +271,10 @@ def test_edge_values_bytes_equal_pymavlink(v: float, seq: int) -> None:
         for armed in (True, False):
             assert_same_frame("actuator_controls", (t, np.full(4, v), armed), seq)
             assert_same_frame("actuator_controls", (t, np.zeros(4), armed), seq)
+    for t in (0, 1, 2**32 - 1, 2**32):
+        for name in ("L", "ALPHA", "TENSION", hil.RELEASED_NAME, "ABCDEFGHIJ", "ABCDEFGHIJK", ""):
+            assert_same_frame("named_value", (t, name, v), seq)
+            assert_same_frame("named_value", (t, name, np.float64(v)), seq)
 
 
 def test_hot_frames_are_truncated_like_pymavlink() -> None:
@@ -229,25 +296,28 @@ def test_hot_frames_are_truncated_like_pymavlink() -> None:
 
 
 def test_a_step_of_frames_equals_send_many_with_seq_wrap_and_buffer_growth() -> None:
-    """A plant step (STATUSTEXT, HIL_SENSOR, HIL_STATE_QUATERNION, NAMED_VALUE_FLOATs, ODOMETRY), several steps in
-    a row through the sequence number's wrap, in a buffer too small at first: the same bytes, frame for frame, as
-    pymavlink packs them one after the other."""
+    """A plant step (STATUSTEXT, HIL_SENSOR, HIL_STATE_QUATERNION, NAMED_VALUE_FLOATs, a cold message, ODOMETRY),
+    several steps in a row through the sequence number's wrap, in a buffer too small at first: the same bytes,
+    frame for frame, as pymavlink packs them one after the other."""
     rng = np.random.default_rng(1)
     ours_mav, ref_mav = sender(250, 42, 0), sender(250, 42, 0)
     frames = HilFrames(ours_mav, capacity_bytes=16)
     for step in range(20):
         v = [rng.normal(size=3) for _ in range(6)]
-        cold = [hil.statustext(4, f"step {step}"), *(hil.named_value(step, n, rng.normal()) for n in ("L", "ALPHA"))]
+        truth = [(step, n, rng.normal()) for n in ("L", "ALPHA", "TENSION", hil.RELEASED_NAME)]
+        cold = [hil.statustext(4, f"step {step}"), hil.heartbeat(step % 2 == 0)]
         frames.reset()
         frames.append_message(cold[0])
         frames.hil_sensor(step, v[0], v[1])
         frames.hil_state_quaternion(step, v[2], v[3], v[1], v[4], v[0])
-        for m in cold[1:]:
-            frames.append_message(m)
+        for args in truth:
+            frames.named_value(*args)
+        frames.append_message(cold[1])
         frames.odometry(step, v[2], v[3], v[5], v[1])
         ref = [pymavlink_frame(m, ref_mav) for m in (cold[0], hil.hil_sensor(step, v[0], v[1]))]
         ref += [pymavlink_frame(hil.hil_state_quaternion(step, v[2], v[3], v[1], v[4], v[0]), ref_mav)]
-        ref += [pymavlink_frame(m, ref_mav) for m in cold[1:]]
+        ref += [pymavlink_frame(hil.named_value(*args), ref_mav) for args in truth]
+        ref += [pymavlink_frame(cold[1], ref_mav)]
         ref += [pymavlink_frame(hil.odometry(step, v[2], v[3], v[5], v[1]), ref_mav)]
         view = frames.view()
         assert [bytes(view[a:b]) for a, b in frames.spans()] == ref
@@ -278,11 +348,12 @@ def test_pymavlink_decodes_the_frames() -> None:
         frames.odometry(t, p, e, vb, om)
         frames.hil_state_quaternion(t, p, e, om, vn, a)
         frames.actuator_controls(t, motors, armed=bool(rng.integers(0, 2)))
+        frames.named_value(t % 2**32, "TENSION", a[0])
         msgs = mavlink.MAVLink(None).parse_buffer(bytes(frames.view()))
         assert msgs is not None and [m.get_type() for m in msgs] == [
-            "HIL_SENSOR", "ODOMETRY", "HIL_STATE_QUATERNION", "HIL_ACTUATOR_CONTROLS"]  # fmt: skip
-        sensor, odom, state, controls = msgs
-        assert [m.get_seq() for m in msgs] == [(msgs[0].get_seq() + i) % 256 for i in range(4)]
+            "HIL_SENSOR", "ODOMETRY", "HIL_STATE_QUATERNION", "HIL_ACTUATOR_CONTROLS", "NAMED_VALUE_FLOAT"]  # fmt: skip
+        sensor, odom, state, controls, named = msgs
+        assert [m.get_seq() for m in msgs] == [(msgs[0].get_seq() + i) % 256 for i in range(5)]
         assert all((m.get_srcSystem(), m.get_srcComponent()) == (3, 4) for m in msgs)
         assert sensor.time_usec == odom.time_usec == state.time_usec == controls.time_usec == t
         assert (sensor.xacc, sensor.ygyro, sensor.fields_updated, sensor.id) == (f32(a[0]), f32(g[1]), 0b111111, 0)
@@ -295,6 +366,7 @@ def test_pymavlink_decodes_the_frames() -> None:
         else:
             assert controls.controls == [0.0] * 16
         assert controls.flags == 1
+        assert (named.time_boot_ms, named.name, named.value) == (t % 2**32, "TENSION", f32(a[0]))
 
 
 # -- the parser: pymavlink's results on any stream -----------------------------------------------------------------
@@ -313,13 +385,26 @@ def random_value(rnd: random.Random, ftype: str) -> float | int:
     return 0 if rnd.random() < 0.3 else rnd.randint(lo, hi)
 
 
+def random_chars(rnd: random.Random, n: int) -> bytes:
+    """A char[n] value: mostly an ASCII name of 1..n characters (n often), now and then NULs inside or bytes
+    beyond ASCII (what another sender might put there)."""
+    r = rnd.random()
+    if r < 0.1:
+        return bytes(rnd.randint(0, 255) for _ in range(rnd.randint(0, n)))
+    size = n if r < 0.4 else rnd.randint(1, n)
+    return bytes(rnd.choice(b"ABCLTZ_019az\x00" if r < 0.5 else b"ABCDEFGHIJKLMNOPQRSTUVWXYZ_") for _ in range(size))
+
+
 def random_hot_message(rnd: random.Random) -> mavlink.MAVLink_message:
-    """One of the four with random field values, zeros often (so payloads are truncated, even to one byte)."""
+    """One of the five with random field values, zeros often (so payloads are truncated, even to one byte)."""
     cls = rnd.choice(HOT_CLASSES)
     all_zero = rnd.random() < 0.05
     args: list[object] = []
     lengths = [cls.array_lengths[order] for order in cls.orders]  # array_lengths go in wire order
     for ftype, n in zip(cls.fieldtypes, lengths, strict=True):
+        if ftype == "char":  # a char array is one bytes value
+            args.append(b"" if all_zero else random_chars(rnd, n))
+            continue
         values = [0 if all_zero else random_value(rnd, ftype) for _ in range(max(n, 1))]
         args.append(values if n else values[0])
     return cls(*args)
@@ -329,7 +414,8 @@ def random_cold_message(rnd: random.Random) -> mavlink.MAVLink_message:
     return rnd.choice([
         lambda: hil.heartbeat(rnd.random() < 0.5),
         lambda: hil.statustext(rnd.randint(0, 7), "x" * rnd.randint(0, 60)),
-        lambda: hil.named_value(rnd.randint(0, 2**32 - 1), rnd.choice(["L", "ALPHA", "RELEASED"]), rnd.random()),
+        lambda: mavlink.MAVLink_named_value_int_message(rnd.randint(0, 2**32 - 1), random_chars(rnd, 10),
+                                                        rnd.randint(-(2**31), 2**31 - 1)),  # like 251, but cold
         lambda: hil.gripper_release(rnd.randint(0, 255)),
         lambda: mavlink.MAVLink_command_ack_message(rnd.randint(0, 65535), rnd.randint(0, 9)),
     ])()  # fmt: skip
@@ -362,14 +448,18 @@ def unknown_id_frame(rnd: random.Random) -> bytes:
 def random_piece(rnd: random.Random, mav: mavlink.MAVLink, signer: mavlink.MAVLink) -> bytes:
     """One piece of a stream: mostly hot frames, and every kind of frame and garbage pymavlink must handle."""
     kind = rnd.random()
-    if kind < 0.45:
+    if kind < 0.42:
         return pymavlink_frame(random_hot_message(rnd), mav)
+    if kind < 0.45:  # the plant's payload truth, as its builder makes it
+        name = rnd.choice(["L", "ALPHA", "BETA", "TENSION", hil.RELEASED_NAME, "ABCDEFGHIJ"])
+        return pymavlink_frame(hil.named_value(rnd.randint(0, 2**32 - 1), name, random_value(rnd, "float")), mav)
     if kind < 0.55:
         return pymavlink_frame(random_cold_message(rnd), mav)
     if kind < 0.60:  # a signed frame, hot or cold
         return pymavlink_frame(random_hot_message(rnd) if rnd.random() < 0.7 else random_cold_message(rnd), signer)
-    if kind < 0.64:  # MAVLink 1 (HIL_ACTUATOR_CONTROLS has an id < 256 and a v1 form)
-        msg = rnd.choice([hil.heartbeat(True), mavlink.MAVLink_hil_actuator_controls_message(1, [0.5] * 16, 1, 1)])
+    if kind < 0.64:  # MAVLink 1 (HIL_ACTUATOR_CONTROLS and NAMED_VALUE_FLOAT have ids < 256 and a v1 form)
+        msg = rnd.choice([hil.heartbeat(True), mavlink.MAVLink_hil_actuator_controls_message(1, [0.5] * 16, 1, 1),
+                          hil.named_value(7, "TENSION", 2.5)])  # fmt: skip
         return msg.pack(mav, force_mavlink1=True)
     if kind < 0.72:  # a frame with a flipped bit: bad CRC, wrong length (swallowing what follows), bad flags
         frame = bytearray(pymavlink_frame(random_hot_message(rnd) if rnd.random() < 0.8 else random_cold_message(rnd),
@@ -503,20 +593,23 @@ def test_hot_frames_are_decoded_here_and_others_by_pymavlink() -> None:
     """The fast path is taken for exactly the unsigned MAVLink 2 hot frames with a good CRC."""
     mav = sender(0, 9, 10)
     hot = [pymavlink_frame(hil.actuator_controls(5, np.full(4, 0.25), True), mav),
-           pymavlink_frame(hil.odometry(5, np.ones(3), np.zeros(3), np.ones(3), np.zeros(3)), mav)]  # fmt: skip
+           pymavlink_frame(hil.odometry(5, np.ones(3), np.zeros(3), np.ones(3), np.zeros(3)), mav),
+           pymavlink_frame(hil.named_value(5, "TENSION", 1.5), mav)]  # fmt: skip
     cold = pymavlink_frame(hil.heartbeat(True), mav)
     bad = bytearray(hot[0])
     bad[-1] ^= 0xFF
     rx = mavlink.MAVLink(None)
     rx.robust_parsing = True
-    got = FrameParser(rx).feed(hot[0] + cold + bytes(bad) + b"\x00\x01" + hot[1])
+    got = FrameParser(rx).feed(hot[0] + cold + bytes(bad) + b"\x00\x01" + hot[1] + hot[2])
     assert [type(m).__name__ for m in got] == ["HotHilActuatorControls", "MAVLink_heartbeat_message",
-                                               "MAVLink_bad_data", "MAVLink_bad_data", "HotOdometry"]  # fmt: skip
-    controls, odom = got[0], got[4]
+                                               "MAVLink_bad_data", "MAVLink_bad_data", "HotOdometry",
+                                               "HotNamedValueFloat"]  # fmt: skip
+    controls, odom, named = got[0], got[4], got[5]
     assert controls.controls[:4] == [0.25] * 4 and controls.mode == hil.MODE_ARMED and controls.flags == 1
     assert isinstance(odom.q, list) and odom.q == [1.0, 0.0, 0.0, 0.0] and (odom.x, odom.y, odom.z) == (1.0,) * 3
     assert (odom.get_srcSystem(), odom.get_srcComponent(), odom.get_seq(), odom.get_msgId()) == (9, 10, 1, 331)
-    assert HOT_MESSAGE_IDS == {107, 331, 115, 93}
+    assert (named.time_boot_ms, named.name, named.value, named.get_msgId()) == (5, "TENSION", 1.5, 251)
+    assert HOT_MESSAGE_IDS == {107, 331, 115, 93, 251}
 
 
 def test_the_parser_needs_a_robust_empty_pymavlink_parser() -> None:
@@ -589,3 +682,89 @@ def test_stream_poll_counts_and_logs_as_before(tmp_path: Path) -> None:
     assert [m.time_usec for m in got[:3]] == [0, 1, 2]
     assert stream.bad_data == 1 and stream.received == 4 and tlog.records == 4
     assert stream.poll(0.0) == [] and stream.closed
+
+
+# -- the plant on the codec (no sockets: a stand-in plant and link) ------------------------------------------------
+class RecordingPlant:
+    """What PlantServer reads of the plant for payload truth and actuator answers; records the motor commands."""
+
+    def __init__(self, t_s: float) -> None:
+        self.t_s = t_s
+        self.commands: list[tuple[int, np.ndarray]] = []
+        self.formation_size_m, self.alpha, self.beta, self.tension_n = 2.0, np.float64(0.125), -0.0, math.nan
+        self.released = False
+
+    def set_motor_commands(self, vehicle_index: int, commands: np.ndarray) -> None:
+        self.commands.append((vehicle_index, commands.copy()))
+
+
+def plant_server(t_s: float) -> PlantServer:
+    server = object.__new__(PlantServer)  # only what _payload_truth and _handle use
+    server.plant = RecordingPlant(t_s)  # type: ignore[assignment]
+    return server
+
+
+def test_the_plants_payload_truth_is_the_bytes_pymavlink_packed() -> None:
+    """_payload_truth encodes the five NAMED_VALUE_FLOATs the plant appended as pymavlink messages before, in the
+    same order, with the same sequence numbers (released or not, NaN tension, numpy floats)."""
+    server = plant_server(0.0)
+    plant = server.plant
+    for released in (False, True):
+        plant.released = released  # type: ignore[attr-defined]
+        ours_mav, ref_mav = sender(253, 1, 0), sender(253, 1, 0)
+        frames = HilFrames(ours_mav)
+        frames.reset()
+        server._payload_truth(frames, 123_456_789)
+        ms = 123_456
+        before = [hil.named_value(ms, "L", plant.formation_size_m), hil.named_value(ms, "ALPHA", plant.alpha),  # type: ignore[attr-defined]
+                  hil.named_value(ms, "BETA", plant.beta), hil.named_value(ms, "TENSION", plant.tension_n),  # type: ignore[attr-defined]
+                  hil.named_value(ms, hil.RELEASED_NAME, 1.0 if released else 0.0)]  # fmt: skip
+        assert bytes(frames.view()) == b"".join(pymavlink_frame(m, ref_mav) for m in before)
+        assert len(frames) == 5 and ours_mav.seq == ref_mav.seq
+
+
+def controls_message(t_us: int, controls: list[float], mode: int) -> mavlink.MAVLink_hil_actuator_controls_message:
+    """Any controls (the builder sends zeros when disarmed), padded to 16."""
+    return mavlink.MAVLink_hil_actuator_controls_message(t_us, controls + [0.0] * (16 - len(controls)), mode, 1)
+
+
+def test_the_plant_takes_fresh_finite_answers_and_rejects_the_others() -> None:
+    """_handle: a fresh answer's controls[0..3] (zeros when disarmed) go to the plant, in one reused array; a stale
+    one or one with a non-finite control among the four (armed or not) is rejected and counted, the plant
+    untouched; controls[4..] do not matter."""
+    server = plant_server(0.5)
+    plant = server.plant
+    stream = SimpleNamespace()
+    link = VehicleLink(1, None, stream=stream)  # type: ignore[arg-type]
+    t_us = 500_000
+    answers = [
+        (hil.actuator_controls(t_us, np.array([0.1, 0.2, 0.3, 0.4]), True), [0.1, 0.2, 0.3, 0.4]),
+        (hil.actuator_controls(t_us, np.array([0.9, 0.8, 0.7, 0.6]), False), [0.0] * 4),
+        (hil.actuator_controls(t_us - 4000, np.full(4, 0.5), True), None),  # stale
+        (hil.actuator_controls(t_us + 1, np.full(4, 0.5), True), None),  # from the future
+        *(
+            (controls_message(t_us, [0.5, 0.5, bad, 0.5], mode), None)  # not finite, armed or not
+            for bad in (math.nan, math.inf, -math.inf)
+            for mode in (MODE_ARMED, MODE_DISARMED)
+        ),
+        (controls_message(t_us, [0.25] * 4 + [math.nan] * 12, MODE_DISARMED), [0.0] * 4),
+        (controls_message(t_us, [0.75, -1.0, 2.0, 0.0] + [math.inf] * 12, MODE_ARMED), [0.75, -1.0, 2.0, 0.0]),
+    ]
+    mav = sender()
+    rx = mavlink.MAVLink(None)
+    rx.robust_parsing = True
+    parser = FrameParser(rx)
+    rejected = 0
+    for msg, taken in answers:
+        (decoded,) = parser.feed(pymavlink_frame(msg, mav))
+        n = len(plant.commands)  # type: ignore[attr-defined]
+        server._handle(link, stream, decoded)  # type: ignore[arg-type]
+        if taken is None:
+            rejected += 1
+            assert len(plant.commands) == n  # type: ignore[attr-defined]
+        else:
+            index, commands = plant.commands[-1]  # type: ignore[attr-defined]
+            assert index == 1 and commands.tolist() == [float(np.float32(c)) for c in taken]
+            assert link.answered_us == t_us
+        assert link.rejected == rejected
+    assert rejected == 8 and link.commands.dtype == np.float64 and link.commands.shape == (4,)

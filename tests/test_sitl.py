@@ -56,13 +56,14 @@ def _port_is_free(port: int) -> bool:
     return port_free(port)
 
 
-def test_sitl_matches_the_in_process_run_within_a_millimetre(sitl_dir: str) -> None:
-    """Same classes, same delivery rule: positions agree within 1 mm at every logged sample (float32 on MAVLink)."""
+def test_sitl_matches_the_in_process_run_within_a_micrometre(sitl_dir: str) -> None:
+    """Same classes, same delivery rule: positions agree within 1e-6 m at every logged sample (issue 14's
+    bound; measured 4e-9 m over scenario 4's 40 s: the only difference is ODOMETRY's float32 fields)."""
     sitl, ref = clean_sitl(sitl_dir), in_process()
     assert sitl.data.shape == ref.data.shape
     np.testing.assert_array_equal(sitl.col("t_s"), ref.col("t_s"))
     for name in POSITION_COLUMNS:
-        assert np.max(np.abs(sitl.col(name) - ref.col(name))) < 1e-3, name
+        assert np.max(np.abs(sitl.col(name) - ref.col(name))) < 1e-6, name
     assert sitl.summary["peer_packets_missing"] == 0
     assert sitl.summary["formation_size_error_max_m"] == pytest.approx(
         ref.summary["formation_size_error_max_m"], rel=0.01
@@ -109,6 +110,20 @@ def test_two_sitl_runs_are_identical(sitl_dir: str) -> None:
     """Lockstep: a second run gives the identical time series, bit for bit."""
     again = run_sitl("scenario4", Path(sitl_dir) / "again", duration_s=DURATION_S)
     np.testing.assert_array_equal(again.data, clean_sitl(sitl_dir).data)
+
+
+def test_the_unix_socket_transport_flies_the_tcp_run_bit_for_bit(sitl_dir: str, tmp_path: Path) -> None:
+    """The optional local HIL transport ([hil] transport = "unix", ``--hil-transport unix``) carries the same
+    frames: the time series equals the TCP run's bit for bit, and both ends said which socket they used."""
+    local = run_sitl("scenario4", tmp_path / "unix", duration_s=DURATION_S, hil_transport="unix")
+    np.testing.assert_array_equal(local.data, clean_sitl(sitl_dir).data)
+    plant_log = (tmp_path / "unix" / "plant.stderr.log").read_text()
+    assert plant_log.count("HIL endpoint listening on unix:@ycable-hil-") == 2
+    for i in (0, 1):
+        assert (
+            "connected to the plant on unix:@ycable-hil-"
+            in (tmp_path / "unix" / f"flightstack{i}.stderr.log").read_text()
+        )
 
 
 def test_a_secured_sitl_flies_the_same_run_bit_for_bit(sitl_dir: str, tmp_path: Path) -> None:

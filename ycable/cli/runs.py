@@ -11,6 +11,7 @@ from typing import Any
 from ground.disturbances import check_applicable
 from ground.runconfig import disturb_overrides
 from ground.scenario import load_scenario
+from ground.sitl_config import HIL_TRANSPORT_HELP, HIL_TRANSPORTS
 from ycable.cli.common import (
     EXIT_OK,
     EXIT_RUNTIME_ERROR,
@@ -90,6 +91,9 @@ def cmd_sitl(args: argparse.Namespace) -> int:
             raise ValueError("--speed needs --realtime, --offboard, --px4 or --ardupilot")
         if args.autopilot != "px4" and not args.offboard:
             raise ValueError("--autopilot needs --offboard")
+        if args.hil_transport is not None and (args.offboard or real_autopilot):
+            raise ValueError("--hil-transport is the lockstep's (plant + our flight stacks): not with --offboard, "
+                             "--px4 or --ardupilot")  # fmt: skip
         if args.offboard and (args.realtime or args.no_ude or args.epsilon is not None):
             raise ValueError("--offboard is real time with the configured gains: no --realtime, --no-ude, --epsilon")
         harness = "autopilot" if args.offboard or real_autopilot else "sitl"
@@ -114,6 +118,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
             speed=args.speed or 1.0,
             free=args.free_ports,
             disturb=disturb_overrides(args.disturb),
+            hil_transport=args.hil_transport,
         )
     except SitlError as exc:
         eprint(f"error: {exc}")
@@ -225,6 +230,7 @@ def register_sitl(sub: Any) -> None:
     p.add_argument("--speed", type=positive_float, metavar="X",
                    help="real-time speed factor (with --realtime, --offboard, --px4 or --ardupilot; below 1 where "
                    "the host cannot keep up)")  # fmt: skip
+    p.add_argument("--hil-transport", choices=HIL_TRANSPORTS, default=None, help=HIL_TRANSPORT_HELP)
     p.add_argument("--offboard", action="store_true",
                    help="the drop-in path: plant in vehicle mode (PX4-like MAVLink vehicles) + one `ycable offboard` "
                    "per vehicle, in real time")  # fmt: skip

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ground.config_file import ConfigError
 from ground.runconfig import DISTURB_HELP, PORTS_HELP, disturb_overrides, load_run_configs, parse_ports
+from ground.sitl_config import HIL_TRANSPORT_HELP, HIL_TRANSPORTS
 from ycable.harness.flightstack_process import FlightStackProcess
 from ycable.process import install_stop_handlers
 
@@ -20,6 +21,7 @@ def build_parser(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("--instance", type=int, choices=(0, 1), required=True, help="0: vehicle 1, 1: vehicle 2")
     ap.add_argument("--out", type=Path, required=True, help="run folder (log rows, stats, .tlog)")
     ap.add_argument("--ports", default=None, help=PORTS_HELP)
+    ap.add_argument("--hil-transport", choices=HIL_TRANSPORTS, default=None, help=HIL_TRANSPORT_HELP)
     ap.add_argument("--realtime", action="store_true", help="real-time run: vehicle 1 takes offboard setpoints")
     ap.add_argument("--params", type=Path, default=None, help="a QGroundControl .params file to load at start")
     ap.add_argument("--epsilon", type=float, default=None)
@@ -42,6 +44,8 @@ def run(args: argparse.Namespace) -> int:
         )
         if args.ports:
             cfgs = replace(cfgs, sitl=cfgs.sitl.with_all_ports(parse_ports(args.ports, len(cfgs.sitl.all_ports()))))
+        if args.hil_transport is not None:
+            cfgs = replace(cfgs, sitl=cfgs.sitl.with_hil_transport(args.hil_transport))
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

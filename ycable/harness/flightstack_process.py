@@ -215,20 +215,24 @@ class FlightStackProcess:
         s = self.cfgs.sitl
         if not self.link.wait_for_peer(s.peer_wait_s):
             raise ConnectionError(f"vehicle {3 - self.vehicle_id} did not appear on Zenoh within {s.peer_wait_s} s")
-        host, port = s.hil_host, s.hil_ports[self.instance]
+        family, address = s.hil_address(self.instance)
+        endpoint = s.hil_endpoint(self.instance)
         deadline = time.monotonic() + s.connect_timeout_s
         while True:
+            sock = socket.socket(family, socket.SOCK_STREAM)
+            sock.settimeout(1.0)
             try:
-                sock = socket.create_connection((host, port), timeout=1.0)
+                sock.connect(address)
                 break
             except OSError:
+                sock.close()
                 if time.monotonic() > deadline:
-                    raise ConnectionError(f"no plant on tcp:{host}:{port} within {s.connect_timeout_s} s") from None
+                    raise ConnectionError(f"no plant on {endpoint} within {s.connect_timeout_s} s") from None
                 time.sleep(0.05)
         tlog = TlogWriter(self.out_dir / f"vehicle{self.vehicle_id}_hil.tlog")
         self.stream = MavlinkStream(sock, s.system_ids[self.instance], s.component_id, tlog, self._tlog_clock)
         self.stream.send(hil.heartbeat(armed=True))
-        log.info("vehicle %d: connected to the plant on tcp:%s:%d", self.vehicle_id, host, port)
+        log.info("vehicle %d: connected to the plant on %s", self.vehicle_id, endpoint)
 
     def _tlog_clock(self) -> int:
         return TLOG_EPOCH_US + int(round(self.meas.t_s * 1e6))

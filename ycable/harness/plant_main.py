@@ -17,7 +17,7 @@ from ground.offboard_config import load_offboard
 from ground.px4_sim_config import load_px4_sim
 from ground.runconfig import DISTURB_HELP, PORTS_HELP, RunConfigs, disturb_overrides, load_run_configs, parse_ports
 from ground.sim_estimate_config import load_sim_estimate
-from ground.sitl_config import SitlConfig
+from ground.sitl_config import HIL_TRANSPORT_HELP, HIL_TRANSPORTS, SitlConfig
 from sim_plant.arducopter_vehicle import GUID_OPTIONS_SET_ATTITUDE_TARGET_THRUST
 from sim_plant.ardupilot_server import ArduPilotJsonServer, JsonLockstepError
 from sim_plant.px4_server import Px4PlantServer
@@ -31,6 +31,7 @@ def build_parser(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
     ap.add_argument("scenario", help="scenario name or TOML path")
     ap.add_argument("--out", type=Path, required=True, help="run folder for the plant's log rows and stats")
     ap.add_argument("--ports", default=None, help=PORTS_HELP)
+    ap.add_argument("--hil-transport", choices=HIL_TRANSPORTS, default=None, help=HIL_TRANSPORT_HELP)
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--disturb", action="append", metavar="KEY=VALUE", help=DISTURB_HELP)
     ap.add_argument("--realtime", action="store_true", help="pace simulated time to the wall clock")
@@ -99,6 +100,8 @@ def run(args: argparse.Namespace) -> int:
         sitl = cfg.sitl
         if args.ports:
             sitl = sitl.with_all_ports(parse_ports(args.ports, len(sitl.all_ports())))
+        if args.hil_transport is not None:
+            sitl = sitl.with_hil_transport(args.hil_transport)
         if not args.speed > 0:
             raise ValueError("--speed must be > 0")
         behind_autopilots = args.vehicle_mode or args.px4_sim or args.ardupilot_sim is not None

@@ -68,11 +68,13 @@ def run_sitl(
     free: bool = True,
     on_started: Callable[[SitlRun], None] | None = None,
     disturb: dict[str, Any] | None = None,
+    hil_transport: str | None = None,
 ) -> RunResult:
     """Run one SITL case to completion and return the same RunResult as the in-process harness.
 
     ``free``: move the whole run to free ports (parallel runs never collide); otherwise use the ports
-    of configs/sitl.toml (PX4's 4560 + instance, 14550, 14540 + instance, ...).
+    of configs/sitl.toml (PX4's 4560 + instance, 14550, 14540 + instance, ...). ``hil_transport``: "tcp" or
+    "unix" instead of sitl.toml's ``[hil] transport``.
     """
     cfgs = load_run_configs(scenario, config_dir, duration_s, epsilon, disturb)
     check_applicable(cfgs.scenario.disturbances, "sitl", cfgs.scenario.source)
@@ -91,6 +93,8 @@ def run_sitl(
             common += ["--config-dir", str(config_dir)]
         for key, value in (disturb or {}).items():
             common += ["--disturb", format_override(key, value)]
+        if hil_transport is not None:
+            common += ["--hil-transport", hil_transport]
         plant_argv = ycable_argv("plant", *common)
         stack_args: list[str] = []
         if realtime:
