@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import random
+import socket
 import struct
 from collections.abc import Callable
 from pathlib import Path
@@ -624,6 +625,8 @@ def test_the_parser_needs_a_robust_empty_pymavlink_parser() -> None:
 
 # -- MavlinkStream on the codec (a stand-in socket: no network) ----------------------------------------------------
 class FakeSocket:
+    family = socket.AF_INET  # a TCP connection's (MavlinkStream sets TCP_NODELAY on TCP only)
+
     def __init__(self, incoming: list[bytes] | None = None) -> None:
         self.sent: list[bytes] = []
         self.incoming = incoming or []
