@@ -14,8 +14,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from flightstack.peer import I_VEHICLE, InProcessPeerBus, slot_valid
 from flightstack.telemetry_view import StackTelemetry
 from ground.config import load_gains, load_vehicle
+from ground.peer_packet import FRAME_GPS, FRAME_MOCAP, PeerPacket
 from ground.scenario import load_scenario
 from ycable.harness.sim import Simulation
 
@@ -130,3 +132,36 @@ def test_the_compiled_loop_stops_at_the_same_plant_fault_with_the_same_limit_cou
     summary = per_tick["result"].summary
     assert summary["plant_fault"] is not None and "payload reached the line" in summary["plant_fault"]
     assert summary["limit_ticks"]["thrust"] > 0
+
+
+def test_the_compiled_validity_rule_is_is_valid() -> None:
+    """The compiled loop checks a peer packet with flightstack.peer.slot_valid, the SITL and offboard paths
+    with PeerPacket.is_valid: on random packets, most of them broken in one way (a NaN or inf anywhere, an
+    unknown sender or frame kind, a negative accuracy, a GPS origin off the globe), both say the same."""
+    rng = np.random.default_rng(14)
+    bus = InProcessPeerBus()
+    outcomes = set()
+    for n in range(3000):
+        p = PeerPacket(vehicle_id=int(rng.choice([1, 2, 2, 0, 3])), seq=n, t_s=float(rng.uniform(0, 100)))
+        for arr in (p.xi, p.xi_dot, p.u_t, p.formation_size):
+            arr[:] = rng.normal(size=arr.size)
+        p.frame_kind = int(rng.choice([0, FRAME_MOCAP, FRAME_GPS, FRAME_GPS, 7]))
+        p.frame_origin[:] = (rng.uniform(-120, 120), rng.uniform(-200, 200), rng.uniform(0, 500))
+        p.frame_accuracy_m[:] = rng.uniform(-0.1, 2.0, size=2)
+        if rng.random() < 0.3:  # one non-finite number somewhere
+            arrays = [p.xi, p.xi_dot, p.u_t, p.formation_size, p.frame_origin, p.frame_accuracy_m]
+            target = arrays[int(rng.integers(len(arrays)))]
+            target[int(rng.integers(target.size))] = rng.choice([np.nan, np.inf, -np.inf])
+        elif rng.random() < 0.05:
+            p.t_s = float(rng.choice([np.nan, np.inf]))
+        bus._publish(p)  # the bus's own path into its slot arrays (an unknown sender is not stored)
+        if p.vehicle_id not in (1, 2):
+            continue
+        j = p.seq % bus.slots_f.shape[1]
+        compiled = bool(slot_valid(bus.slots_f[p.vehicle_id - 1, j], bus.slots_i[p.vehicle_id - 1, j]))
+        assert compiled == p.is_valid(), p
+        outcomes.add(compiled)
+        slot_i = bus.slots_i[p.vehicle_id - 1, j].copy()
+        slot_i[I_VEHICLE] = 0  # a slot claiming an unknown sender: never valid
+        assert not slot_valid(bus.slots_f[p.vehicle_id - 1, j], slot_i)
+    assert outcomes == {True, False}
