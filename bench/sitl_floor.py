@@ -60,7 +60,8 @@ def read_exact(sock: socket.socket, n: int, buf: bytearray) -> None:
 
 
 def unix_path(port: int) -> str:
-    return f"/tmp/ycable-floor-{port}.sock"
+    """The Unix socket of a HIL port, in the abstract namespace as the SITL's (no file left behind)."""
+    return f"\0ycable-floor-{port}"
 
 
 def plant(hil_ports: list[int], steps: int, unix: bool) -> None:
@@ -68,7 +69,6 @@ def plant(hil_ports: list[int], steps: int, unix: bool) -> None:
     listeners = []
     for port in hil_ports:
         if unix:
-            Path(unix_path(port)).unlink(missing_ok=True)
             s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
             s.bind(unix_path(port))
         else:
