@@ -7,14 +7,13 @@ one. A transport only has to keep the last two packets of its peer.
 
 from __future__ import annotations
 
-import math
 from typing import Protocol
 
 import numpy as np
 from numba import njit
 
 from ground.kernel_cache import invalidate_on_change
-from ground.peer_packet import FRAME_GPS, FRAME_KINDS, PeerPacket
+from ground.peer_packet import PeerPacket, packet_valid
 
 
 class PeerLink(Protocol):
@@ -150,20 +149,10 @@ def bus_slot(slots_i: np.ndarray, sender: int, seq: int, delay: int) -> int:
 
 @njit(cache=True)
 def slot_valid(f: np.ndarray, i: np.ndarray) -> bool:
-    """PeerPacket.is_valid of the packet in one slot (f: its F_* floats, i: its I_* integers): finite numbers,
-    a known sender and a well-formed frame (ground.peer_packet.frame_problem), compiled."""
-    if i[I_VEHICLE] != 1 and i[I_VEHICLE] != 2:
-        return False
-    for k in range(F_COUNT):
-        if not math.isfinite(f[k]):
-            return False
-    kind = i[I_FRAME_KIND]
-    known = False
-    for kk in FRAME_KINDS:
-        known = known or kind == kk
-    if not known or f[F_ACCURACY] < 0.0 or f[F_ACCURACY + 1] < 0.0:
-        return False
-    return kind != FRAME_GPS or (-90.0 < f[F_ORIGIN] < 90.0 and -180.0 <= f[F_ORIGIN + 1] <= 180.0)
+    """PeerPacket.is_valid of the packet in one slot (f: its F_* floats, i: its I_* integers), by the same
+    compiled rule (ground.peer_packet.packet_valid)."""
+    return packet_valid(i[I_VEHICLE], f[F_T], f[F_XI:F_XI_DOT], f[F_XI_DOT:F_U_T], f[F_U_T:F_SIZE],
+                        f[F_SIZE:F_ORIGIN], i[I_FRAME_KIND], f[F_ORIGIN:F_ACCURACY], f[F_ACCURACY:F_COUNT])  # fmt: skip
 
 
 @njit(cache=True)

@@ -10,7 +10,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
+from ground.kernel_cache import invalidate_on_change
 from ground.numerics import all_finite
 
 # PeerPacket.status bits: what an offboard controller (``ycable offboard``) tells its peer
@@ -59,21 +61,61 @@ class PeerPacket:
 
     def is_valid(self) -> bool:
         """Finite numbers, a known sender and a well-formed frame: a packet that fails is never used."""
-        if self.vehicle_id not in (1, 2) or not math.isfinite(self.t_s):
-            return False
-        if not all_finite(self.xi, self.xi_dot, self.u_t, self.formation_size):
-            return False
-        if not all_finite(self.frame_origin, self.frame_accuracy_m, self.frame_origin, self.frame_accuracy_m):
-            return False
-        return frame_problem(self.frame_kind, self.frame_origin, self.frame_accuracy_m) == ""
+        return packet_valid(self.vehicle_id, self.t_s, self.xi, self.xi_dot, self.u_t, self.formation_size,
+                            self.frame_kind, self.frame_origin, self.frame_accuracy_m)  # fmt: skip
+
+
+# frame_code's answers: why a packet's frame fields are malformed
+FRAME_OK, FRAME_BAD_KIND, FRAME_BAD_ACCURACY, FRAME_BAD_ORIGIN = 0, 1, 2, 3
+
+
+@njit(cache=True)
+def frame_code(kind: int, lat_deg: float, lon_deg: float, accuracy_h_m: float, accuracy_v_m: float) -> int:
+    """FRAME_OK, or why a packet's frame fields (finite values) are malformed: an unknown kind, a negative
+    accuracy, a GPS origin off the globe. The one rule; :func:`frame_problem` words it."""
+    if kind != FRAME_UNKNOWN and kind != FRAME_MOCAP and kind != FRAME_GPS:
+        return FRAME_BAD_KIND
+    if accuracy_h_m < 0.0 or accuracy_v_m < 0.0:
+        return FRAME_BAD_ACCURACY
+    if kind == FRAME_GPS and not (-90.0 < lat_deg < 90.0 and -180.0 <= lon_deg <= 180.0):
+        return FRAME_BAD_ORIGIN
+    return FRAME_OK
+
+
+@njit(cache=True)
+def packet_valid(
+    vehicle_id: int,
+    t_s: float,
+    xi: np.ndarray,
+    xi_dot: np.ndarray,
+    u_t: np.ndarray,
+    formation_size: np.ndarray,
+    frame_kind: int,
+    frame_origin: np.ndarray,
+    frame_accuracy_m: np.ndarray,
+) -> bool:
+    """PeerPacket.is_valid on the packet's fields, compiled, so that the in-process harness's compiled loop
+    (flightstack.peer.slot_valid) checks its packets by the same rule."""
+    if (vehicle_id != 1 and vehicle_id != 2) or not math.isfinite(t_s):
+        return False
+    if not all_finite(xi, xi_dot, u_t, formation_size):
+        return False
+    if not all_finite(frame_origin, frame_accuracy_m, frame_origin, frame_accuracy_m):
+        return False
+    code = frame_code(frame_kind, frame_origin[0], frame_origin[1], frame_accuracy_m[0], frame_accuracy_m[1])
+    return code == FRAME_OK
 
 
 def frame_problem(kind: int, origin: np.ndarray | tuple[float, ...], accuracy_m: np.ndarray | tuple[float, ...]) -> str:
     """Why a packet's frame fields are malformed ("" if they are well formed); their values are finite."""
-    if kind not in FRAME_KINDS:
+    code = frame_code(kind, float(origin[0]), float(origin[1]), float(accuracy_m[0]), float(accuracy_m[1]))
+    if code == FRAME_BAD_KIND:
         return f"frame kind {kind}"
-    if accuracy_m[0] < 0.0 or accuracy_m[1] < 0.0:
+    if code == FRAME_BAD_ACCURACY:
         return f"negative accuracy {accuracy_m[0]}, {accuracy_m[1]}"
-    if kind == FRAME_GPS and not (-90.0 < origin[0] < 90.0 and -180.0 <= origin[1] <= 180.0):
+    if code == FRAME_BAD_ORIGIN:
         return f"origin latitude {origin[0]} or longitude {origin[1]} out of range"
     return ""
+
+
+invalidate_on_change(__name__)  # packet_valid compiles in ground.numerics: see ground.kernel_cache
